@@ -1,0 +1,139 @@
+"""Quality metrics of a learned policy ``theta -> z*`` on objectives with a known optimum."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from ctxcore.errors import ObjectiveError, SpecError
+from ctxcore.objectives.registry import ObjectiveHandle
+from ctxcore.space import Box
+
+__all__ = ["KnownOptimumObjective", "Policy", "PolicyError", "PolicyPrediction", "policy_error"]
+
+
+class PolicyPrediction(Protocol):
+    """What ``Policy.predict`` returns: anything with a ``mean`` of shape ``(n, d_z)``."""
+
+    @property
+    def mean(self) -> Any:  # numpy array, or a tensor convertible to one
+        ...
+
+
+class Policy(Protocol):
+    """A learned policy: ``predict(theta)`` for contexts ``(n, d_t)``."""
+
+    def predict(self, theta: np.ndarray) -> PolicyPrediction:
+        ...
+
+
+@runtime_checkable
+class KnownOptimumObjective(Protocol):
+    """An objective whose true minimizer and noise-free values are known (the synthetic ones)."""
+
+    variables: Box
+    contexts: Box
+
+    def optimum(self, theta: np.ndarray) -> np.ndarray:
+        ...
+
+    def noiseless(self, z: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        ...
+
+
+@dataclass(frozen=True)
+class PolicyError:
+    """How far a policy is from the true optimum on held-out contexts.
+
+    Attributes
+    ----------
+    mean_error, max_error : float
+        Mean and max over contexts of ``|(mu - z*) / width|_2``, the Euclidean distance in units
+        of the variable box (each coordinate divided by its box width).
+    mean_regret : float
+        Mean over contexts of ``f(clip(mu), theta) - f(z*, theta)`` (noise-free; >= 0 up to
+        rounding for a minimized objective).
+    n_test : int
+        Number of held-out contexts.
+    """
+
+    mean_error: float
+    max_error: float
+    mean_regret: float
+    n_test: int
+
+
+def _resolve(objective: object) -> KnownOptimumObjective:
+    obj = objective.objective() if isinstance(objective, ObjectiveHandle) else objective
+    label = objective.name if isinstance(objective, ObjectiveHandle) else type(obj).__name__
+    if not callable(getattr(obj, "optimum", None)):
+        raise ObjectiveError(
+            f"policy_error needs an objective with a known optimum: {label!r} has no "
+            "'optimum(theta)' method (use a synthetic objective, e.g. 'synthetic.smooth')")
+    missing = [a for a in ("noiseless", "variables", "contexts") if not hasattr(obj, a)]
+    if missing:
+        raise ObjectiveError(
+            f"policy_error needs 'noiseless', 'variables' and 'contexts' on the objective; "
+            f"{label!r} lacks {', '.join(missing)}")
+    return obj  # type: ignore[return-value]
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):  # a torch tensor
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=float)
+
+
+def policy_error(
+    policy: Policy, objective: KnownOptimumObjective | ObjectiveHandle, n_test: int = 200,
+    seed: int = 0,
+) -> PolicyError:
+    """Distance and regret of a policy's mean prediction against the true optimum.
+
+    Parameters
+    ----------
+    policy : Policy
+        Anything with ``predict(theta)`` returning an object whose ``.mean`` has shape
+        ``(n, d_z)`` for ``theta`` of shape ``(n, d_t)``.
+    objective : objective instance or ObjectiveHandle
+        An objective with ``optimum``, ``noiseless``, ``variables`` and ``contexts`` (the
+        synthetic ones), or a handle from :func:`ctxcore.objectives.get` building one.
+    n_test : int
+        Number of held-out contexts, drawn uniformly from ``objective.contexts``.
+    seed : int
+        Seed of ``numpy.random.default_rng`` for those contexts.
+
+    Returns
+    -------
+    PolicyError
+
+    Raises
+    ------
+    ObjectiveError
+        If the objective has no known optimum (or no noise-free evaluation).
+    SpecError
+        If ``n_test < 1`` or the policy's prediction has the wrong shape.
+    """
+    if int(n_test) < 1:
+        raise SpecError(f"n_test must be >= 1, got {n_test}")
+    n_test = int(n_test)
+    obj = _resolve(objective)
+    d_z = obj.variables.dim
+    rng = np.random.default_rng(seed)
+    thetas = obj.contexts.from_unit(rng.random((n_test, obj.contexts.dim)))  # (n, d_t)
+
+    mu = _to_numpy(policy.predict(thetas).mean)
+    if mu.ndim == 1 and d_z == 1 and mu.shape[0] == n_test:
+        mu = mu[:, None]
+    if mu.shape != (n_test, d_z):
+        raise SpecError(f"policy.predict(theta).mean has shape {mu.shape}, expected "
+                        f"({n_test}, {d_z})")
+    z_star = np.asarray(obj.optimum(thetas), dtype=float).reshape(n_test, d_z)
+
+    err = np.linalg.norm((mu - z_star) / obj.variables.width, axis=1)  # (n,)
+    regret = (np.asarray(obj.noiseless(obj.variables.clip(mu), thetas), dtype=float)
+              - np.asarray(obj.noiseless(z_star, thetas), dtype=float))  # (n,)
+    return PolicyError(mean_error=float(err.mean()), max_error=float(err.max()),
+                       mean_regret=float(regret.mean()), n_test=n_test)
