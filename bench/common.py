@@ -1,0 +1,95 @@
+"""Shared helpers for benchmark scripts: timing statistics and the results file.
+
+Every benchmark prints its figures and writes ``bench/results/NAME.json`` holding the figures,
+the command that produced them and machine information. Benchmarks are figures, not tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU, cores, Python and key library versions, and the git commit."""
+    info: dict[str, Any] = {
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+    }
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    for mod in ("numpy", "torch", "botorch", "gpytorch", "casadi"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - a missing library is just not reported
+            pass
+    try:
+        info["commit"] = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+            cwd=Path(__file__).parent, check=False,
+        ).stdout.strip()
+    except OSError:
+        pass
+    return info
+
+
+def stats(samples_s: list[float] | np.ndarray, unit: str = "ms") -> dict[str, float]:
+    """Median, p90, p99, mean, min of samples given in seconds, converted to ``unit``."""
+    scale = {"s": 1.0, "ms": 1e3, "us": 1e6}[unit]
+    a = np.asarray(samples_s, float) * scale
+    return {
+        f"median_{unit}": float(np.median(a)),
+        f"p90_{unit}": float(np.percentile(a, 90)),
+        f"p99_{unit}": float(np.percentile(a, 99)),
+        f"mean_{unit}": float(a.mean()),
+        f"min_{unit}": float(a.min()),
+        "n": int(a.size),
+    }
+
+
+def time_calls(fn: Callable[[], object], n: int, warmup: int = 10) -> list[float]:
+    """Wall time in seconds of ``n`` calls of ``fn`` after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def write_result(name: str, figures: dict[str, Any], command: str | None = None) -> Path:
+    """Write ``bench/results/NAME.json`` and print the figures."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "name": name,
+        "command": command or "ctx bench " + name,
+        "figures": figures,
+        "machine": machine_info(),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    print(json.dumps(figures, indent=2))
+    print(f"wrote {path}")
+    return path

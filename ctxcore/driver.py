@@ -1,0 +1,336 @@
+"""The resumable ask/tell driver of a study: paper Alg. 1 (inner) inside Alg. 2 (outer).
+
+``ask()`` returns the next :class:`Request` (outer index, inner index, z, θ, seeds); ``tell()``
+records its value. The driver's whole state rebuilds from the spec plus the ordered list of told
+values (:meth:`StudyDriver.restore`), either by replaying every fit or, much faster, from the
+hyperparameter checkpoint the driver hands out after each tell (:meth:`StudyDriver.checkpoint`).
+Both paths ask exactly the points the uninterrupted study would.
+
+Sequence of a study (``J`` outer iterations, ``K`` inner iterations, ``n₀`` initial points):
+
+* outer ``j``: context ``θ_j`` — a scrambled Sobol point for ``j < outer.initial``, then
+  ``argmax log det Σ_s(θ)`` (or ``trace``, ``random``, ``grid``);
+* inner ``k``: for the first context, ``n₀`` Sobol points in z; then ``K`` UCB steps
+  ``z = argmax μ_o + (β·decay^k)^½ σ_o`` with θ fixed, refitting ``GP_o`` after each value;
+* end of the inner loop: ``z*_j = argmax_z μ_o(z, θ_j)`` (or the best observed), ``GP_s`` is
+  refitted on ``(θ, z*)`` and a new policy version is published.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch.quasirandom import SobolEngine
+
+from ctxcore.errors import StudyStateError
+from ctxcore.models.solution import SolutionModel
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.policy import Policy, export_solution_model
+from ctxcore.seeding import derive
+from ctxcore.spec import StudySpec
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Request:
+    """One evaluation to make: ``J(z, θ)`` averaged over ``seeds``."""
+
+    outer: int
+    inner: int
+    theta: tuple[float, ...]
+    z: tuple[float, ...]
+    seeds: tuple[int, ...]
+    kind: str  # "sobol" or "ucb"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Request:
+        return cls(int(d["outer"]), int(d["inner"]), tuple(map(float, d["theta"])),
+                   tuple(map(float, d["z"])), tuple(map(int, d["seeds"])), str(d["kind"]))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A told request: its value ``J`` (user's sense), or ``None`` when the evaluation failed."""
+
+    request: Request
+    value: float | None
+
+
+@dataclass(frozen=True)
+class Solution:
+    """One outer-loop result ``(θ_j, z*_j)``."""
+
+    outer: int
+    theta: tuple[float, ...]
+    z: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class TellResult:
+    """What a tell changed: a finished inner loop yields a solution and a new policy version."""
+
+    solution: Solution | None = None
+    policy_version: int | None = None
+    checkpoint: dict[str, Any] = field(default_factory=dict)
+
+
+class StudyDriver:
+    """The state machine of one study (see the module docstring).
+
+    Example:
+        >>> driver = StudyDriver(spec)                    # doctest: +SKIP
+        >>> while (req := driver.ask()) is not None:      # doctest: +SKIP
+        ...     driver.tell(req, evaluate(req))
+        >>> driver.policy.predict(theta).mean             # doctest: +SKIP
+    """
+
+    def __init__(self, spec: StudySpec, study_id: str | None = None) -> None:
+        self.spec = spec
+        self.study_id = study_id
+        self.variables = spec.variable_box
+        self.contexts = spec.context_box
+        sg = spec.surrogate
+        self.surrogate = Surrogate(self.variables, self.contexts, kernel=sg.kernel,
+                                   max_points=sg.max_points, replacement=sg.replacement)
+        sm = spec.solution_model
+        self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
+                                            dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr)
+        self.history: list[Observation] = []
+        self.solutions: list[Solution] = []
+        self.policy: Policy | None = None
+        self._outer = 0
+        self._inner = 0
+        self._theta: np.ndarray | None = None
+        self._pending: Request | None = None
+        seed = spec.seed
+        # Sobol sequences of the whole study, drawn once from derived seeds.
+        self._sobol_ctx = SobolEngine(self.contexts.dim, scramble=True,
+                                      seed=derive(seed, "sobol-context")).draw(
+            spec.outer.initial, dtype=torch.float64).numpy()
+        n_z = spec.inner.initial + spec.inner.iterations  # spare points for failed evaluations
+        self._sobol_z = SobolEngine(self.variables.dim, scramble=True,
+                                    seed=derive(seed, "sobol-variables")).draw(
+            n_z, dtype=torch.float64).numpy()
+        self._sobol_used = 0
+        self._fitting = True  # False while restoring from a checkpoint
+        if spec.objective.seeds == "common":
+            self._common_seeds = tuple(derive(seed, "sim", r)
+                                       for r in range(spec.objective.simulations))
+
+    # -- progress --------------------------------------------------------------------------
+    def inner_total(self, outer: int) -> int:
+        """Evaluations in the inner loop of outer iteration ``outer``."""
+        return self.spec.inner.iterations + (self.spec.inner.initial if outer == 0 else 0)
+
+    @property
+    def done(self) -> bool:
+        return self._outer >= self.spec.outer.iterations
+
+    @property
+    def position(self) -> tuple[int, int]:
+        """``(outer, inner)`` of the next request."""
+        return self._outer, self._inner
+
+    @property
+    def policy_version(self) -> int:
+        return len(self.solutions)
+
+    # -- ask -------------------------------------------------------------------------------
+    def ask(self) -> Request | None:
+        """The next request, or ``None`` when the study is complete. Idempotent until told."""
+        if self.done:
+            return None
+        if self._pending is None:
+            self._pending = self._make_request()
+        return self._pending
+
+    def _seeds(self, j: int, k: int) -> tuple[int, ...]:
+        if self.spec.objective.seeds == "common":
+            return self._common_seeds
+        return tuple(derive(self.spec.seed, "sim", j, k, r)
+                     for r in range(self.spec.objective.simulations))
+
+    def _make_request(self) -> Request:
+        j, k = self._outer, self._inner
+        if self._theta is None:
+            self._theta = self._next_context(j)
+        theta = self._theta
+        n0 = self.spec.inner.initial if j == 0 else 0
+        if k < n0 or self.surrogate.n == 0:
+            z = self.variables.from_unit(self._sobol_z[self._sobol_used % len(self._sobol_z)])
+            kind = "sobol"
+        else:
+            inner = self.spec.inner
+            beta = inner.beta * inner.beta_decay ** (k - n0)
+            z = self.surrogate.ucb_argmax(theta, beta, seed=derive(self.spec.seed, "ucb", j, k))
+            kind = "ucb"
+        return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), self._seeds(j, k),
+                       kind)
+
+    def _next_context(self, j: int) -> np.ndarray:
+        outer = self.spec.outer
+        if j < outer.initial:
+            return self.contexts.from_unit(self._sobol_ctx[j])
+        if outer.sampling in ("logdet", "trace"):
+            return self.solution_model.next_context(outer.sampling,
+                                                    seed=derive(self.spec.seed, "outer", j))
+        if outer.sampling == "random":
+            rng = np.random.default_rng(derive(self.spec.seed, "random-context", j))
+            return self.contexts.from_unit(rng.random(self.contexts.dim))
+        return self._grid_context()
+
+    def _grid_context(self) -> np.ndarray:
+        """The point of a regular grid farthest from every context sampled so far (maximin)."""
+        d = self.contexts.dim
+        levels = max(2, math.ceil(self.spec.outer.iterations ** (1.0 / d)))
+        axis = np.linspace(0.0, 1.0, levels)
+        grid = np.array(list(itertools.product(axis, repeat=d)))
+        seen = np.array([self.contexts.to_unit(s.theta) for s in self.solutions])
+        if len(seen) == 0:
+            return self.contexts.from_unit(grid[0])
+        dist = np.sqrt(((grid[:, None, :] - seen[None]) ** 2).sum(-1)).min(1)
+        return self.contexts.from_unit(grid[int(np.argmax(dist))])
+
+    # -- tell ------------------------------------------------------------------------------
+    def tell(self, request: Request, value: float | None) -> TellResult:
+        """Record the value of the pending request (``None``: the evaluation failed and its
+        point is skipped, never fed to the surrogate). Refits ``GP_o``; at the end of an inner
+        loop computes ``z*``, refits ``GP_s`` and publishes a new policy."""
+        if self._pending is None or request != self._pending:
+            raise StudyStateError(
+                f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
+                f"awaits {self._describe_pending()}")
+        if value is not None and not math.isfinite(value):
+            raise StudyStateError(f"value {value} is not finite; tell None for a failed evaluation")
+        self._record(request, value)
+        if value is not None:
+            self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
+                                      request.inner))
+        solution = None
+        if self._inner >= self.inner_total(self._outer):
+            solution = self._finish_outer(z_star=None)
+        return TellResult(solution=solution,
+                          policy_version=self.policy_version if solution else None,
+                          checkpoint=self.checkpoint())
+
+    def _describe_pending(self) -> str:
+        if self._pending is None:
+            return "no tell (call ask first)" if not self.done else "nothing (it is complete)"
+        return f"(outer {self._pending.outer}, inner {self._pending.inner})"
+
+    def _record(self, request: Request, value: float | None) -> None:
+        """Apply a told value to the data (no fitting)."""
+        self.history.append(Observation(request, value))
+        if request.kind == "sobol":
+            self._sobol_used += 1
+        if value is not None:
+            self.surrogate.add(np.array(request.z), np.array(request.theta),
+                               self.spec.sign * value, request.outer)
+        self._inner += 1
+        self._pending = None
+
+    def _finish_outer(self, z_star: np.ndarray | None) -> Solution:
+        j = self._outer
+        theta = self._theta
+        assert theta is not None
+        if z_star is None:
+            z_star = self._solve_inner(j, theta)
+        sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)))
+        self.solutions.append(sol)
+        self.solution_model.add(theta, z_star)
+        if self._fitting:
+            self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
+            self._publish()
+        self._outer += 1
+        self._inner = 0
+        self._theta = None
+        return sol
+
+    def _solve_inner(self, j: int, theta: np.ndarray) -> np.ndarray:
+        if self.surrogate.n == 0:
+            raise StudyStateError(
+                "every evaluation so far failed, so the surrogate has no data; check the "
+                "objective (see the evaluations' errors)")
+        if self.spec.inner.returns == "best_observed" and j in self.surrogate.outer:
+            return self.surrogate.best_observed(j)
+        return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
+
+    def _publish(self) -> None:
+        art = export_solution_model(self.solution_model, version=self.policy_version,
+                                    study_id=self.study_id)
+        self.policy = Policy(art)
+
+    # -- checkpoint and restore ------------------------------------------------------------
+    def checkpoint(self) -> dict[str, Any]:
+        """JSON-able state that, with the told values, restores the driver without refitting:
+        the hyperparameters of both models and the solutions of the finished outer loops."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "n_told": len(self.history),
+            "surrogate": self.surrogate.params,
+            "solution_model": self.solution_model.params,
+            "solutions": [asdict(s) for s in self.solutions],
+        }
+
+    @classmethod
+    def restore(cls, spec: StudySpec, observations: list[Observation],
+                checkpoint: dict[str, Any] | None = None,
+                study_id: str | None = None) -> StudyDriver:
+        """Rebuild a driver from its told values.
+
+        With ``checkpoint`` (from :meth:`checkpoint` after the last of ``observations``) no model
+        is refitted; without it every fit is replayed. Either way each observation must be
+        what the driver would have asked, else :class:`StudyStateError`.
+        """
+        driver = cls(spec, study_id=study_id)
+        if checkpoint is None:
+            for obs in observations:
+                driver._check_matches(driver.ask(), obs.request)
+                driver.tell(driver.ask(), obs.value)  # type: ignore[arg-type]
+            return driver
+        if checkpoint.get("format") != CHECKPOINT_FORMAT or \
+                checkpoint.get("n_told") != len(observations):
+            raise StudyStateError(
+                f"checkpoint is for {checkpoint.get('n_told')} told values, got "
+                f"{len(observations)}; restore without a checkpoint to replay every fit")
+        solutions = [Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]))
+                     for s in checkpoint["solutions"]]
+        driver._fitting = False
+        for obs in observations:
+            req = obs.request
+            if (req.outer, req.inner) != driver.position:
+                raise StudyStateError(
+                    f"observation (outer {req.outer}, inner {req.inner}) out of order; expected "
+                    f"{driver.position}")
+            if driver._theta is None:
+                driver._theta = np.array(req.theta)
+            driver._record(req, obs.value)
+            if driver._inner >= driver.inner_total(driver._outer):
+                driver._finish_outer(np.array(solutions[driver._outer].z))
+        driver._fitting = True
+        driver.surrogate.load(checkpoint["surrogate"])
+        driver.solution_model.load(checkpoint["solution_model"])
+        if driver.solutions:
+            driver._publish()
+        return driver
+
+    def _check_matches(self, asked: Request | None, told: Request) -> None:
+        if asked is None:
+            raise StudyStateError("more observations than the study has evaluations")
+        same = (asked.outer, asked.inner, asked.seeds) == (told.outer, told.inner, told.seeds) \
+            and np.allclose(asked.z, told.z, atol=1e-9) \
+            and np.allclose(asked.theta, told.theta, atol=1e-9)
+        if not same:
+            raise StudyStateError(
+                f"stored evaluation (outer {told.outer}, inner {told.inner}) z={told.z} "
+                f"θ={told.theta} is not what this spec asks (z={asked.z}, θ={asked.theta}); "
+                "the spec or the library version changed since it was stored")

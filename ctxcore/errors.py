@@ -1,0 +1,38 @@
+"""Typed exceptions of ctxcore.
+
+Every error a user can cause derives from :class:`CtxError`, so callers (the CLI, the REST
+service) can turn it into a clear message without catching unrelated bugs.
+"""
+
+from __future__ import annotations
+
+
+class CtxError(Exception):
+    """Base class of every ctxcore error."""
+
+
+class SpecError(CtxError, ValueError):
+    """A study spec, space or parameter is invalid; the message names the field."""
+
+
+class ObjectiveError(CtxError):
+    """An objective could not be found, built or evaluated."""
+
+
+class UnknownObjectiveError(ObjectiveError, KeyError):
+    """No objective is registered under the given name and it is not an import path."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep the message readable.
+        return str(self.args[0]) if self.args else ""
+
+
+class ObjectiveValueError(ObjectiveError, ValueError):
+    """An objective returned something that is not a finite number or a mapping with `value`."""
+
+
+class StudyStateError(CtxError, RuntimeError):
+    """An ask/tell call does not fit the study's state (for example a tell for a stale request)."""
+
+
+class NotFittedError(CtxError, RuntimeError):
+    """A model or policy was used before it had any data."""

@@ -1,0 +1,97 @@
+"""Helpers shared by the GP models: hyperparameter state, fitting, dtype."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import gpytorch
+
+import torch
+from botorch.exceptions.warnings import OptimizationWarning
+from botorch.fit import fit_gpytorch_mll
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from linear_operator.utils.warnings import NumericalWarning
+
+from ctxcore.seeding import torch_seed
+
+DTYPE = torch.float64
+
+#: JSON-able hyperparameters: raw parameter name → nested list of floats.
+Params = dict[str, Any]
+
+
+def torch_threads() -> int:
+    """Intra-op threads for model work: ``CTX_TORCH_THREADS``, default 1.
+
+    Our matrices are small (at most a few thousand rows); with several threads torch spends more
+    time synchronizing than computing, and far more when simulation workers share the cores
+    (a 30-point DKL fit measured 1.7 s on one thread against 8.5 s on two, beside one busy core).
+    """
+    return max(1, int(os.environ.get("CTX_TORCH_THREADS", "1")))
+
+
+@contextmanager
+def exact() -> Iterator[None]:
+    """Exact linear algebra (Cholesky) at every size, on :func:`torch_threads` threads.
+
+    Our GPs hold at most a few thousand points, where Cholesky is fast, exact and deterministic;
+    GPyTorch would otherwise switch to iterative solvers above 800 points.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(torch_threads())
+    try:
+        with gpytorch.settings.fast_computations(False, False, False), \
+                gpytorch.settings.max_cholesky_size(10**7):
+            yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def get_params(model: torch.nn.Module) -> Params:
+    """Every raw parameter of ``model`` as nested lists (exact float64 round trip through JSON)."""
+    return {name: p.detach().cpu().tolist() for name, p in model.named_parameters()}
+
+
+def set_params(model: torch.nn.Module, params: Params) -> None:
+    """Load :func:`get_params` output into a model of the same structure (the warm start)."""
+    own = dict(model.named_parameters())
+    missing = set(own) - set(params)
+    if missing:
+        raise ValueError(f"hyperparameter state lacks {sorted(missing)}")
+    with torch.no_grad():
+        for name, p in own.items():
+            p.copy_(torch.as_tensor(params[name], dtype=p.dtype))
+
+
+def fit_exact(model: torch.nn.Module, seed: int, maxiter: int = 200) -> None:
+    """Fit hyperparameters by maximizing the exact marginal likelihood with L-BFGS-B.
+
+    ``fit_gpytorch_mll`` starts from the model's current parameters (the warm start) and, when a
+    fit fails, retries from prior samples drawn from torch's generator, which is seeded here.
+    """
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    with torch_seed(seed), exact(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", OptimizationWarning)
+        warnings.simplefilter("ignore", NumericalWarning)
+        fit_gpytorch_mll(mll, optimizer_kwargs={"options": {"maxiter": maxiter}})
+    model.eval()
+
+
+def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
+    """Fit every parameter (network weights included) with Adam on the exact marginal likelihood."""
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    model.train()
+    with torch_seed(seed), exact():
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        train_x = model.train_inputs[0]
+        train_y = model.train_targets
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = -mll(model(train_x), train_y).sum()
+            loss.backward()
+            opt.step()
+    model.eval()

@@ -1,0 +1,207 @@
+"""The solution model ``GP_s(θ) → z*`` and the context-sampling criteria (paper §III-C).
+
+One output: a ``SingleTaskGP``. Several outputs: BoTorch's ``KroneckerMultiTaskGP``, the ICM
+kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)`` of full rank, learned, and one
+shared noise ``σ_n² I`` as in eq. (3). The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
+(an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with Adam).
+
+Inputs are the contexts normalized to the unit cube; outputs are ``z*`` normalized to the unit
+cube of the variables, then standardized per output.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from botorch.acquisition import AcquisitionFunction
+from botorch.models import KroneckerMultiTaskGP, SingleTaskGP
+from botorch.models.model import Model
+from botorch.models.transforms.outcome import Standardize
+from botorch.optim import optimize_acqf
+from botorch.utils.transforms import t_batch_mode_transform
+from gpytorch.constraints import GreaterThan
+from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.likelihoods import MultitaskGaussianLikelihood
+from gpytorch.priors import LogNormalPrior
+from torch import Tensor
+
+from ctxcore.errors import NotFittedError
+from ctxcore.models.common import (
+    DTYPE,
+    Params,
+    exact,
+    fit_adam,
+    fit_exact,
+    get_params,
+    set_params,
+)
+from ctxcore.models.kernels import DeepKernel, base_kernel
+from ctxcore.seeding import torch_seed
+from ctxcore.space import Box
+
+#: Jitter added to predictive covariances before taking their log-determinant.
+LOGDET_JITTER = 1e-10
+
+
+def joint_covariance(model: Model, X: Tensor) -> Tensor:
+    """Predictive covariance across outputs at each of ``b`` single points.
+
+    Args:
+        model: a fitted solution model (one or several outputs).
+        X: a ``b x 1 x d`` tensor of unit-cube contexts.
+
+    Returns:
+        A ``b x Q x Q`` tensor ``Σ_s(θ)`` of the latent outputs (paper eq. 3), in standardized
+        units, ICM correlation included.
+    """
+    # GPyTorch's exact prediction of the latent f (not ``model.posterior``: the Kronecker
+    # posterior of KroneckerMultiTaskGP drops the cross-output covariance at a test point).
+    with exact():
+        mvn = model(X)
+    cov = mvn.covariance_matrix
+    q = cov.shape[-1] // X.shape[-2]
+    return cov.reshape(*X.shape[:-2], q, q)
+
+
+class PosteriorLogDet(AcquisitionFunction):
+    """``log det Σ_s(θ)``: the conditional entropy of the solution at θ up to constants (eq. 9)."""
+
+    @t_batch_mode_transform(expected_q=1)
+    def forward(self, X: Tensor) -> Tensor:
+        cov = joint_covariance(self.model, X)
+        eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
+        return torch.logdet(cov + LOGDET_JITTER * eye)
+
+
+class PosteriorTrace(AcquisitionFunction):
+    """``tr Σ_s(θ)``: the sum of the outputs' variances (the reference code's criterion)."""
+
+    @t_batch_mode_transform(expected_q=1)
+    def forward(self, X: Tensor) -> Tensor:
+        return joint_covariance(self.model, X).diagonal(dim1=-2, dim2=-1).sum(-1)
+
+
+class SolutionModel:
+    """Data ``(θ_j, z*_j)`` of the outer loop and the GP fitted to them."""
+
+    def __init__(self, contexts: Box, variables: Box, *, kernel: str = "matern32",
+                 dkl_steps: int = 300, dkl_lr: float = 0.01) -> None:
+        self.contexts = contexts
+        self.variables = variables
+        self.kernel = kernel
+        self.dkl_steps = dkl_steps
+        self.dkl_lr = dkl_lr
+        self.thetas: list[np.ndarray] = []  # unit cube
+        self.zs: list[np.ndarray] = []  # unit cube of the variables
+        self.params: Params | None = None
+        self._model: Model | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.thetas)
+
+    @property
+    def q(self) -> int:
+        return self.variables.dim
+
+    def add(self, theta: np.ndarray, z_star: np.ndarray) -> None:
+        """Add one solution pair in actual units."""
+        self.thetas.append(self.contexts.to_unit(theta))
+        self.zs.append(self.variables.to_unit(z_star))
+        self._model = None
+
+    def _data_kernel(self) -> Kernel:
+        d = self.contexts.dim
+        if self.kernel == "dkl":
+            return DeepKernel(d)
+        return base_kernel(self.kernel, None, d)
+
+    def _build(self, init_seed: int | None = None) -> Model:
+        if self.n == 0:
+            raise NotFittedError("the solution model has no data yet")
+        X = torch.tensor(np.array(self.thetas), dtype=DTYPE)
+        Y = torch.tensor(np.array(self.zs), dtype=DTYPE)
+        # The DKL network's initial weights are the only random part of a model's construction.
+        with torch_seed(0 if init_seed is None else init_seed):
+            kernel = self._data_kernel()
+        if self.q == 1:
+            model: Model = SingleTaskGP(X, Y, covar_module=ScaleKernel(kernel),
+                                        outcome_transform=Standardize(m=1))
+        else:
+            noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)
+            likelihood = MultitaskGaussianLikelihood(
+                num_tasks=self.q, rank=0, has_task_noise=False, noise_prior=noise_prior,
+                noise_constraint=GreaterThan(1e-6, transform=None,
+                                             initial_value=noise_prior.mode),
+            )
+            model = KroneckerMultiTaskGP(X, Y, likelihood=likelihood, data_covar_module=kernel,
+                                         rank=self.q, outcome_transform=Standardize(m=self.q))
+        model.to(DTYPE)
+        if self.params is not None:
+            set_params(model, self.params)
+        model.eval()
+        return model
+
+    def fit(self, seed: int) -> Params:
+        """Refit (warm-started from the previous fit when there is one); returns the params."""
+        model = self._build(init_seed=seed)
+        if self.kernel == "dkl":
+            fit_adam(model, seed, steps=self.dkl_steps, lr=self.dkl_lr)
+        else:
+            fit_exact(model, seed)
+        self.params = get_params(model)
+        # Queries use a model rebuilt from the stored params, exactly as a resumed study does.
+        self._model = None
+        return self.params
+
+    def load(self, params: Params | None) -> None:
+        self.params = params
+        self._model = None
+
+    @property
+    def model(self) -> Model:
+        if self._model is None:
+            self._model = self._build()
+        return self._model
+
+    # -- queries ---------------------------------------------------------------------------
+    def posterior(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Torch posterior of ``z*`` in actual units at contexts ``(n, d_θ)``: mean, cov.
+
+        Returns ``(n, Q)`` means and ``(n, Q, Q)`` covariances (one context at a time; the
+        covariance across contexts is not needed by the policy).
+        """
+        u = torch.tensor(self.contexts.to_unit(np.atleast_2d(theta)), dtype=DTYPE).unsqueeze(-2)
+        with torch.no_grad(), exact():
+            mean = self.model.posterior(u).mean.squeeze(-2).numpy()
+            cov = joint_covariance(self.model, u).numpy()
+        std = self.model.outcome_transform.stdvs.reshape(-1).numpy()
+        w = self.variables.width
+        return self.variables.low + mean * w, cov * np.outer(std * w, std * w)
+
+    def next_context(self, sampling: str, seed: int, num_restarts: int = 10,
+                     raw_samples: int = 512) -> np.ndarray:
+        """``argmax_θ log det Σ_s(θ)`` (eq. 9) or ``tr Σ_s(θ)``, multi-start L-BFGS-B."""
+        acq_cls = {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling]
+        d = self.contexts.dim
+        bounds = torch.stack([torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE)])
+        with torch_seed(seed), exact():
+            cand, _ = optimize_acqf(acq_cls(self.model), bounds=bounds, q=1,
+                                    num_restarts=num_restarts, raw_samples=raw_samples)
+        return self.contexts.clip(self.contexts.from_unit(cand.detach().numpy()[0]))
+
+    def criterion(self, sampling: str, theta: np.ndarray) -> np.ndarray:
+        """The sampling criterion at contexts ``(n, d_θ)`` in actual units."""
+        acq = {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling](self.model)
+        u = torch.tensor(self.contexts.to_unit(np.atleast_2d(theta)), dtype=DTYPE).unsqueeze(-2)
+        with torch.no_grad(), exact():
+            return acq(u).numpy()
+
+    # -- export ----------------------------------------------------------------------------
+    def export(self) -> dict[str, Any]:
+        """Everything the numpy :class:`~ctxcore.policy.Policy` needs (see ``policy_from_model``)."""
+        from ctxcore.policy import export_solution_model
+
+        return export_solution_model(self)

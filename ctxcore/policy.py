@@ -1,0 +1,221 @@
+"""The policy: the posterior of the solution model, evaluated with numpy alone.
+
+``Policy.predict(θ)`` returns the adapted parameters ``μ_s(θ)`` with their covariance ``Σ_s(θ)``
+(paper eq. 3) from a JSON artifact holding the training inputs, the precomputed weights
+``W = (K⊗B + σ²I)⁻¹ (Y − m)`` arranged per output, the inverse of the Cholesky factor of
+``K⊗B + σ²I``, the kernel hyperparameters and the normalizations. A controller can load it and
+predict locally, with no torch and no network in its loop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ctxcore.errors import SpecError
+from ctxcore.space import Box, Dim
+
+if TYPE_CHECKING:
+    from ctxcore.models.solution import SolutionModel
+
+FORMAT = "ctx-policy/1"
+_SQRT3 = math.sqrt(3.0)
+_SQRT5 = math.sqrt(5.0)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Adapted parameters for one context (``(d_z,)`` arrays) or many (``(n, d_z)``)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    cov: np.ndarray
+    in_domain: np.ndarray | bool
+
+
+def _kernel_values(kind: str, d: np.ndarray) -> np.ndarray:
+    """Stationary kernel of scaled distances ``d``."""
+    if kind == "matern32":
+        s = _SQRT3 * d
+        return (1.0 + s) * np.exp(-s)
+    if kind == "matern52":
+        s = _SQRT5 * d
+        return (1.0 + s + s * s / 3.0) * np.exp(-s)
+    # rbf, also the base kernel of the deep kernel
+    return np.exp(-0.5 * d * d)
+
+
+class Policy:
+    """A numpy-only solution-model posterior (DESIGN.md §4, "Policy artifact").
+
+    Example:
+        >>> policy = Policy.from_json(text)                      # doctest: +SKIP
+        >>> pred = policy.predict([0.5, -1.0])                   # doctest: +SKIP
+        >>> pred.mean, pred.std, pred.in_domain                  # doctest: +SKIP
+    """
+
+    def __init__(self, artifact: dict[str, Any]) -> None:
+        if artifact.get("format") != FORMAT:
+            raise SpecError(f"not a ctx policy artifact (format {artifact.get('format')!r}, "
+                            f"expected {FORMAT!r})")
+        self.artifact = artifact
+        self.contexts = Box([Dim(**c) for c in artifact["contexts"]])
+        self.variables = Box([Dim(**v) for v in artifact["variables"]])
+        self.version = int(artifact.get("version", 0))
+        self.study_id = artifact.get("study_id")
+        k = artifact["kernel"]
+        self._kind = "rbf" if k["type"] == "dkl" else k["type"]
+        self._layers = [(np.asarray(layer["weight"], float), np.asarray(layer["bias"], float))
+                        for layer in k.get("layers", [])]
+        self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float).reshape(-1)
+        self._B = np.asarray(artifact["B"], float)
+        self._Xf = self._features(np.asarray(artifact["train_x"], float)) * self._inv_ls
+        self._W = np.asarray(artifact["weights"], float)
+        self._Linv = np.asarray(artifact["chol_inv"], float)
+        self._m = np.asarray(artifact["mean_constant"], float)
+        w = self.variables.width
+        self._loc = self.variables.low + np.asarray(artifact["y_mean"], float) * w
+        self._scale = np.asarray(artifact["y_std"], float) * w
+        self._cov_scale = np.outer(self._scale, self._scale)
+        self._q = self._B.shape[0]
+
+    # -- evaluation ------------------------------------------------------------------------
+    def _features(self, u: np.ndarray) -> np.ndarray:
+        for i, (W, b) in enumerate(self._layers):
+            u = u @ W.T + b
+            if i < len(self._layers) - 1:
+                u = np.maximum(u, 0.0)
+        return u
+
+    def _k_star(self, u: np.ndarray) -> np.ndarray:
+        f = self._features(u) * self._inv_ls
+        diff = f[:, None, :] - self._Xf[None, :, :]
+        d = np.sqrt(np.maximum(np.einsum("nij,nij->ni", diff, diff), 0.0))
+        return _kernel_values(self._kind, d)
+
+    def predict(self, theta: np.ndarray | list[float], clip: bool = True) -> Prediction:
+        """Mean, standard deviation and covariance of ``z*`` at ``θ``.
+
+        Args:
+            theta: one context ``(d_θ,)`` or several ``(n, d_θ)``, in actual units.
+            clip: clip the mean into the variable box (what a controller should apply).
+
+        Returns:
+            A :class:`Prediction` with ``mean``/``std`` ``(d_z,)`` or ``(n, d_z)``, ``cov``
+            ``(d_z, d_z)`` or ``(n, d_z, d_z)``, ``in_domain`` a bool or ``(n,)``.
+        """
+        T = np.asarray(theta, dtype=float)
+        single = T.ndim == 1
+        T = np.atleast_2d(T)
+        if T.ndim != 2 or T.shape[1] != self.contexts.dim:
+            raise SpecError(f"context must have {self.contexts.dim} values "
+                            f"({', '.join(self.contexts.names)}), got shape {T.shape}")
+        if not np.all(np.isfinite(T)):
+            raise SpecError("context values must be finite numbers")
+        u = (T - self.contexts.low) / self.contexts.width
+        ks = self._k_star(u)  # (n, N)
+        mean = self._loc + (self._m + ks @ self._W) * self._scale
+        # (k*⊗B)ᵀ, data-major, for each context: (n, N·Q, Q)
+        kb = (ks[:, :, None, None] * self._B).reshape(len(T), -1, self._q)
+        v = self._Linv @ kb
+        cov = (self._B - np.swapaxes(v, 1, 2) @ v) * self._cov_scale
+        std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
+        if clip:
+            mean = np.clip(mean, self.variables.low, self.variables.high)
+        inside = self.contexts.contains(T)
+        if single:
+            return Prediction(mean[0], std[0], cov[0], bool(inside[0]))
+        return Prediction(mean, std, cov, inside)
+
+    # -- artifact --------------------------------------------------------------------------
+    @property
+    def solutions(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sampled contexts and their solutions ``(θ_j, z*_j)`` in actual units."""
+        s = self.artifact.get("solutions") or {"contexts": [], "variables": []}
+        return (np.asarray(s["contexts"], float).reshape(-1, self.contexts.dim),
+                np.asarray(s["variables"], float).reshape(-1, self.variables.dim))
+
+    def to_json(self) -> str:
+        return json.dumps(self.artifact)
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> Policy:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SpecError(f"policy artifact is not valid JSON: {exc}") from None
+        return cls(data)
+
+    def with_meta(self, *, study_id: str | None = None, version: int | None = None) -> Policy:
+        """A copy with another study id or version."""
+        art = dict(self.artifact)
+        if study_id is not None:
+            art["study_id"] = study_id
+        if version is not None:
+            art["version"] = int(version)
+        return Policy(art)
+
+
+def export_solution_model(sm: SolutionModel, *, version: int = 0,
+                          study_id: str | None = None) -> dict[str, Any]:
+    """Build the artifact of a fitted :class:`~ctxcore.models.solution.SolutionModel`.
+
+    The weights are computed here in numpy from the fitted hyperparameters (not copied from
+    torch's caches), so the torch/numpy agreement test checks two computations of eq. (3).
+    """
+    import torch
+    from botorch.models import SingleTaskGP
+
+    from ctxcore.models.kernels import DeepKernel
+
+    model = sm.model
+    with torch.no_grad():
+        if isinstance(model, SingleTaskGP):
+            data_k = model.covar_module.base_kernel
+            B = model.covar_module.outputscale.reshape(1, 1).numpy()
+            means = np.array([float(model.mean_module.constant)])
+            Y = model.train_targets.numpy().reshape(-1, 1)
+        else:
+            data_k = model.covar_module.data_covar_module
+            B = model.covar_module.task_covar_module.covar_matrix.to_dense().numpy()
+            means = np.array([float(m.constant) for m in model.mean_module.base_means])
+            Y = model.train_targets.numpy()
+        noise = float(model.likelihood.noise.reshape(-1)[0])
+        X = model.train_inputs[0].numpy()
+        if isinstance(data_k, DeepKernel):
+            layers = [{"weight": m.weight.numpy().tolist(), "bias": m.bias.numpy().tolist()}
+                      for m in data_k.feature_extractor if isinstance(m, torch.nn.Linear)]
+            kernel = {"type": "dkl", "layers": layers,
+                      "lengthscale": data_k.base.lengthscale.reshape(-1).numpy().tolist()}
+        else:
+            kernel = {"type": sm.kernel,
+                      "lengthscale": data_k.lengthscale.reshape(-1).numpy().tolist()}
+        tf = model.outcome_transform
+        y_mean = tf.means.reshape(-1).numpy()
+        y_std = tf.stdvs.reshape(-1).numpy()
+    art: dict[str, Any] = {
+        "format": FORMAT, "study_id": study_id, "version": version,
+        "contexts": sm.contexts.to_list(), "variables": sm.variables.to_list(),
+        "model": "single" if B.shape[0] == 1 else "icm", "kernel": kernel,
+        "B": B.tolist(), "noise": noise, "mean_constant": means.tolist(),
+        "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
+    }
+    # Build K with the same numpy code the policy uses, then the weights and Cholesky factor.
+    probe = Policy({**art, "weights": np.zeros((len(X), B.shape[0])).tolist(),
+                    "chol_inv": np.eye(len(X) * B.shape[0]).tolist()})
+    K = probe._k_star(X)
+    A = np.kron(K, B) + noise * np.eye(K.shape[0] * B.shape[0])
+    L = np.linalg.cholesky(A)
+    Linv = np.linalg.solve(L, np.eye(len(A)))
+    alpha = Linv.T @ (Linv @ (Y - means).reshape(-1))
+    art["weights"] = (alpha.reshape(len(X), -1) @ B).tolist()
+    art["chol_inv"] = Linv.tolist()
+    art["solutions"] = {
+        "contexts": sm.contexts.from_unit(np.array(sm.thetas)).tolist(),
+        "variables": sm.variables.from_unit(np.array(sm.zs)).tolist(),
+    }
+    return art

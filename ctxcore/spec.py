@@ -1,0 +1,175 @@
+"""The study spec: one pydantic model for the REST body, the CLI's YAML file and the Python API.
+
+Every field but ``name``, ``objective.name``, ``contexts`` and ``variables`` has a default
+(DESIGN.md §4). Validation errors name the offending field, e.g. ``contexts.0.low``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ctxcore.errors import CtxError, SpecError
+from ctxcore.space import MAX_DIMS, Box, Dim
+
+#: Documented upper limits; a spec above them is refused rather than run for days.
+MAX_OUTER_ITERATIONS = 500
+MAX_INNER_ITERATIONS = 500
+MAX_SIMULATIONS = 100_000
+MAX_SURROGATE_POINTS = 5_000
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ObjectiveSpec(_Model):
+    """Which objective to evaluate and how many runs make one evaluation ``J(z, θ)``."""
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    params: dict[str, Any] = Field(default_factory=dict)
+    simulations: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 20
+    batch_size: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 5
+    seeds: Literal["common", "independent"] = "common"
+
+    @model_validator(mode="after")
+    def _params_valid(self) -> ObjectiveSpec:
+        from ctxcore.objectives.registry import validate_params
+
+        try:
+            self.params = validate_params(self.name, self.params)
+        except CtxError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+
+class OuterSpec(_Model):
+    """Outer loop (paper Alg. 2): how many contexts, how many of them Sobol, and how to pick."""
+
+    iterations: Annotated[int, Field(ge=1, le=MAX_OUTER_ITERATIONS)] = 30
+    initial: Annotated[int, Field(ge=1, le=MAX_OUTER_ITERATIONS)] = 5
+    sampling: Literal["logdet", "trace", "random", "grid"] = "logdet"
+
+    @model_validator(mode="after")
+    def _initial_le_iterations(self) -> OuterSpec:
+        if self.initial > self.iterations:
+            raise ValueError(f"initial ({self.initial}) must be <= iterations ({self.iterations})")
+        return self
+
+
+class InnerSpec(_Model):
+    """Inner loop (paper Alg. 1): UCB steps per context, Sobol points for the first context."""
+
+    iterations: Annotated[int, Field(ge=1, le=MAX_INNER_ITERATIONS)] = 30
+    initial: Annotated[int, Field(ge=1, le=MAX_INNER_ITERATIONS)] = 5
+    acquisition: Literal["ucb"] = "ucb"
+    beta: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = 100.0
+    beta_decay: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 1.0
+    returns: Literal["posterior_mean", "best_observed"] = "posterior_mean"
+
+
+class SurrogateSpec(_Model):
+    """The shared surrogate ``GP_o(z, θ)``: kernel, data cap, and replacement rule."""
+
+    kernel: Literal["matern32", "matern52", "rbf"] = "matern32"
+    max_points: Annotated[int, Field(ge=10, le=MAX_SURROGATE_POINTS)] = 600
+    replacement: Literal["fifo", "density"] = "fifo"
+
+
+class SolutionModelSpec(_Model):
+    """The solution model ``GP_s(θ) → z*``; ``dkl`` trains an MLP feature map with Adam."""
+
+    kernel: Literal["matern32", "rbf", "dkl"] = "matern32"
+    dkl_steps: Annotated[int, Field(ge=1, le=20_000)] = 300
+    dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01
+
+
+class StudySpec(_Model):
+    """A whole study (DESIGN.md §4).
+
+    Example:
+        >>> spec = StudySpec.model_validate({
+        ...     "name": "demo", "objective": {"name": "synthetic.quadratic1d"},
+        ...     "contexts": [{"name": "t", "low": 0, "high": 2}],
+        ...     "variables": [{"name": "z", "low": -1, "high": 2}]})
+        >>> spec.outer.sampling
+        'logdet'
+    """
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    objective: ObjectiveSpec
+    sense: Literal["minimize", "maximize"] = "minimize"
+    contexts: Annotated[list[Dim], Field(min_length=1, max_length=MAX_DIMS)]
+    variables: Annotated[list[Dim], Field(min_length=1, max_length=MAX_DIMS)]
+    outer: OuterSpec = Field(default_factory=OuterSpec)
+    inner: InnerSpec = Field(default_factory=InnerSpec)
+    surrogate: SurrogateSpec = Field(default_factory=SurrogateSpec)
+    solution_model: SolutionModelSpec = Field(default_factory=SolutionModelSpec)
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> StudySpec:
+        names = [d.name for d in self.contexts] + [d.name for d in self.variables]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"duplicate dimension names across contexts and variables: {dup}")
+        return self
+
+    @property
+    def context_box(self) -> Box:
+        return Box(self.contexts)
+
+    @property
+    def variable_box(self) -> Box:
+        return Box(self.variables)
+
+    @property
+    def sign(self) -> float:
+        """+1 to maximize, −1 to minimize: the internal models always maximize ``sign·J``."""
+        return 1.0 if self.sense == "maximize" else -1.0
+
+    @property
+    def total_evaluations(self) -> int:
+        """Evaluations the study makes: the first context's Sobol points plus every UCB step."""
+        return self.inner.initial + self.outer.iterations * self.inner.iterations
+
+    @classmethod
+    def parse(cls, data: Any) -> StudySpec:
+        """Validate ``data``, raising :class:`SpecError` whose message lists every bad field."""
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise SpecError(format_validation_error(exc)) from None
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> StudySpec:
+        """Load and validate a YAML spec file; errors name the file and the offending fields."""
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except OSError as exc:
+            raise SpecError(f"cannot read spec {path}: {exc.strerror}") from None
+        except yaml.YAMLError as exc:
+            raise SpecError(f"{path} is not valid YAML: {exc}") from None
+        if not isinstance(data, dict):
+            raise SpecError(f"{path}: a spec is a mapping with name, objective, contexts, variables")
+        try:
+            return cls.parse(data)
+        except SpecError as exc:
+            raise SpecError(f"{path}: {exc}") from None
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def format_validation_error(exc: ValidationError) -> str:
+    """``field.path: message`` for every error of a pydantic validation error, joined by ``; ``."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "spec"
+        msg = err["msg"].removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)

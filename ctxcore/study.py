@@ -1,0 +1,112 @@
+"""``run_study``: drive a study to the end in this process, with any executor."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from ctxcore.driver import Request, Solution, StudyDriver
+from ctxcore.errors import ObjectiveError, StudyStateError
+from ctxcore.executors import Executor, InProcessExecutor, ObjectiveLike, RunResult, aggregate
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.objectives.registry import ObjectiveHandle
+from ctxcore.policy import Policy
+from ctxcore.spec import StudySpec
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a finished or running study."""
+
+    request: Request
+    value: float | None
+    runs: list[RunResult]
+    status: str  # "done" or "failed"
+    error: str | None
+    seconds: float
+
+    @property
+    def outer(self) -> int:
+        return self.request.outer
+
+    @property
+    def inner(self) -> int:
+        return self.request.inner
+
+
+@dataclass
+class StudyResult:
+    """What :func:`run_study` returns."""
+
+    spec: StudySpec
+    policy: Policy
+    evaluations: list[Evaluation]
+    solutions: list[Solution]
+    surrogate: Surrogate
+    seconds: float
+    checkpoint: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def best(self) -> Evaluation | None:
+        done = [e for e in self.evaluations if e.value is not None]
+        if not done:
+            return None
+        return max(done, key=lambda e: self.spec.sign * e.value)  # type: ignore[operator]
+
+
+ProgressFn = Callable[[StudyDriver, Evaluation], None]
+
+
+def resolve_objective(spec: StudySpec, objective: ObjectiveLike | None) -> ObjectiveLike:
+    """The callable to evaluate: the given one, else the spec's registered or import-path name."""
+    if objective is not None:
+        return objective
+    return ObjectiveHandle(spec.objective.name, spec.objective.params)
+
+
+def evaluate_request(executor: Executor, objective: ObjectiveLike, request: Request,
+                     batch_size: int) -> Evaluation:
+    """Run every seed of one request; an objective failure gives a ``failed`` evaluation."""
+    t0 = time.perf_counter()
+    try:
+        runs = executor.evaluate(objective, request.z, request.theta, request.seeds, batch_size)
+    except ObjectiveError as exc:
+        return Evaluation(request, None, [], "failed", str(exc), time.perf_counter() - t0)
+    return Evaluation(request, aggregate(runs), runs, "done", None, time.perf_counter() - t0)
+
+
+def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
+              executor: Executor | None = None, progress: ProgressFn | None = None,
+              study_id: str | None = None) -> StudyResult:
+    """Run a whole study (paper Alg. 2 with Alg. 1 inside) and return its policy.
+
+    Args:
+        spec: the validated study spec.
+        objective: ``f(z, theta, seed) -> float | Mapping``; ``None`` uses ``spec.objective``.
+        executor: where runs happen; ``None`` runs them in this process.
+        progress: called after every evaluation with the driver and the evaluation.
+
+    An evaluation whose objective raises, or returns NaN/inf, is recorded as ``failed`` with the
+    reason and its point is skipped (nothing enters the surrogate); the study goes on.
+
+    Example:
+        >>> result = run_study(StudySpec.from_yaml("examples/synthetic.yaml"))  # doctest: +SKIP
+        >>> result.policy.predict([5.0, 0.0]).mean                              # doctest: +SKIP
+    """
+    fn = resolve_objective(spec, objective)
+    executor = executor or InProcessExecutor()
+    driver = StudyDriver(spec, study_id=study_id)
+    evaluations: list[Evaluation] = []
+    t0 = time.perf_counter()
+    while (req := driver.ask()) is not None:
+        ev = evaluate_request(executor, fn, req, spec.objective.batch_size)
+        driver.tell(req, ev.value)
+        evaluations.append(ev)
+        if progress is not None:
+            progress(driver, ev)
+    if driver.policy is None:
+        raise StudyStateError("the study finished without a policy")
+    return StudyResult(spec, driver.policy, evaluations, list(driver.solutions),
+                       driver.surrogate, time.perf_counter() - t0, driver.checkpoint())
