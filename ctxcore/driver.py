@@ -100,7 +100,8 @@ class StudyDriver:
         self.contexts = spec.context_box
         sg = spec.surrogate
         self.surrogate = Surrogate(self.variables, self.contexts, kernel=sg.kernel,
-                                   max_points=sg.max_points, replacement=sg.replacement)
+                                   max_points=sg.max_points, replacement=sg.replacement,
+                                   warp=sg.warp)
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
                                             dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr)

@@ -77,6 +77,8 @@ class SurrogateSpec(_Model):
     kernel: Literal["matern32", "matern52", "rbf"] = "matern32"
     max_points: Annotated[int, Field(ge=10, le=MAX_SURROGATE_POINTS)] = 600
     replacement: Literal["fifo", "density"] = "fifo"
+    #: ``bilog`` models ``sign(y)·log(1+|y|)`` instead of ``y`` (monotone: same argmax).
+    warp: Literal["none", "bilog"] = "none"
 
 
 class SolutionModelSpec(_Model):

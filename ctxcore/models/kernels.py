@@ -43,12 +43,22 @@ def base_kernel(
     raise ValueError(f"unknown kernel {name!r}; choose one of {KERNEL_NAMES}")
 
 
+def scaled(kernel: Kernel) -> ScaleKernel:
+    """``s² · kernel`` with ``s² ≥ 0.05`` (outputs are standardized, so ``s² ≈ 1`` is typical).
+
+    Without a floor a fit on near-constant data drives ``s²`` to ~1e-11 through the softplus,
+    where its gradient vanishes, and every warm-started fit after it stays stuck there.
+    """
+    return ScaleKernel(kernel, outputscale_constraint=GreaterThan(0.05, transform=None,
+                                                                  initial_value=1.0))
+
+
 def product_kernel(name: str, d_z: int, d_theta: int) -> ScaleKernel:
     """``s² · κ_z(z, z') · κ_θ(θ, θ')`` on inputs laid out ``[z, θ]`` (paper eq. 4)."""
     total = d_z + d_theta
     k_z = base_kernel(name, range(d_z), d_z, total)
     k_t = base_kernel(name, range(d_z, total), d_theta, total)
-    return ScaleKernel(k_z * k_t)
+    return scaled(k_z * k_t)
 
 
 class MLPFeatures(nn.Sequential):

@@ -22,7 +22,7 @@ from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
 from botorch.utils.transforms import t_batch_mode_transform
 from gpytorch.constraints import GreaterThan
-from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import MultitaskGaussianLikelihood
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
@@ -37,7 +37,7 @@ from ctxcore.models.common import (
     get_params,
     set_params,
 )
-from ctxcore.models.kernels import DeepKernel, base_kernel
+from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
 from ctxcore.seeding import torch_seed
 from ctxcore.space import Box
 
@@ -127,7 +127,7 @@ class SolutionModel:
         with torch_seed(0 if init_seed is None else init_seed):
             kernel = self._data_kernel()
         if self.q == 1:
-            model: Model = SingleTaskGP(X, Y, covar_module=ScaleKernel(kernel),
+            model: Model = SingleTaskGP(X, Y, covar_module=scaled(kernel),
                                         outcome_transform=Standardize(m=1))
         else:
             noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)

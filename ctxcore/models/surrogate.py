@@ -24,6 +24,18 @@ from ctxcore.seeding import torch_seed
 from ctxcore.space import Box
 
 
+def warp_values(warp: str, y: np.ndarray) -> np.ndarray:
+    """The GP's targets: ``y`` itself, or ``bilog(y) = sign(y)·log(1 + |y|)``.
+
+    ``bilog`` is monotone, so every argmax is unchanged, and it tames metrics spanning orders of
+    magnitude (a collision penalty of 1e4 beside travel times of 10 s) that a stationary GP
+    models badly.
+    """
+    if warp == "bilog":
+        return np.sign(y) * np.log1p(np.abs(y))
+    return y
+
+
 @dataclass(frozen=True)
 class AcqOptions:
     """Multi-start L-BFGS-B settings for acquisition maximization."""
@@ -45,13 +57,14 @@ class Surrogate:
 
     def __init__(
         self, variables: Box, contexts: Box, *, kernel: str = "matern32", max_points: int = 600,
-        replacement: str = "fifo",
+        replacement: str = "fifo", warp: str = "none",
     ) -> None:
         self.variables = variables
         self.contexts = contexts
         self.kernel = kernel
         self.max_points = max_points
         self.replacement = replacement
+        self.warp = warp
         self.X: list[np.ndarray] = []  # unit-cube rows [z, θ]
         self.y: list[float] = []  # sign · J
         self.outer: list[int] = []  # outer iteration of each point
@@ -97,7 +110,7 @@ class Surrogate:
         if self.n == 0:
             raise NotFittedError("the surrogate has no data yet")
         X = torch.tensor(np.array(self.X), dtype=DTYPE)
-        Y = torch.tensor(self.y, dtype=DTYPE).unsqueeze(-1)
+        Y = torch.tensor(warp_values(self.warp, np.asarray(self.y)), dtype=DTYPE).unsqueeze(-1)
         model = SingleTaskGP(
             X, Y, covar_module=product_kernel(self.kernel, self.dz, self.contexts.dim),
             outcome_transform=Standardize(m=1),
@@ -187,7 +200,7 @@ class Surrogate:
         return self.variables.from_unit(self.X[best][: self.dz])
 
     def predict(self, z: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and variance of ``sign·J`` at rows of ``z`` (n, d_z), ``θ`` (n, d_θ)."""
+        """Posterior mean and variance of the (warped) ``sign·J`` at rows of ``z`` (n, d_z), ``θ`` (n, d_θ)."""
         z = np.atleast_2d(z)
         theta = np.broadcast_to(np.atleast_2d(theta), (len(z), self.contexts.dim))
         X = np.hstack([self.variables.to_unit(z), self.contexts.to_unit(theta)])
@@ -200,7 +213,7 @@ class Surrogate:
         """Data and hyperparameters: enough to rebuild the model (adaptive #2 at query time)."""
         return {
             "kernel": self.kernel, "max_points": self.max_points,
-            "replacement": self.replacement, "variables": self.variables.to_list(),
+            "replacement": self.replacement, "warp": self.warp, "variables": self.variables.to_list(),
             "contexts": self.contexts.to_list(), "X": [r.tolist() for r in self.X],
             "y": list(self.y), "outer": list(self.outer), "params": self.params,
         }
@@ -210,7 +223,8 @@ class Surrogate:
         from ctxcore.space import Dim
 
         s = cls(Box([Dim(**v) for v in d["variables"]]), Box([Dim(**c) for c in d["contexts"]]),
-                kernel=d["kernel"], max_points=d["max_points"], replacement=d["replacement"])
+                kernel=d["kernel"], max_points=d["max_points"], replacement=d["replacement"],
+                warp=d.get("warp", "none"))
         s.X = [np.asarray(r, float) for r in d["X"]]
         s.y = [float(v) for v in d["y"]]
         s.outer = [int(o) for o in d["outer"]]
