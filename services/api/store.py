@@ -1,0 +1,329 @@
+"""The study store: every query of the service, over one :class:`~services.api.db.Database`.
+
+Guarantees (the same on SQLite and PostgreSQL):
+
+* every method is one transaction (``Database.session``) and is safe to call from any thread;
+* state changes are compare-and-set ``UPDATE … WHERE state = …`` checked by row count, so two
+  processes racing for one transition see exactly one winner;
+* a batch result is stored at most once: a second result for a stored batch key
+  ``(evaluation, batch index)`` is ignored (:meth:`Store.store_batch_result` returns ``False``);
+* returned rows are detached snapshots; changing them changes nothing in the database.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import func, or_, select, update
+
+from services.api.db import Database
+from services.api.models import (
+    ACTIVE_STATUSES,
+    BatchRow,
+    EvaluationRow,
+    PolicyRow,
+    RunRow,
+    SolutionRow,
+    StudyRow,
+    utcnow,
+)
+
+
+@dataclass(frozen=True)
+class EvaluationOutcome:
+    """Everything written when an evaluation is told, in one transaction."""
+
+    value: float | None
+    status: str  # done | failed
+    error: str | None
+    metrics: dict[str, Any] | None
+    workers: list[str]
+    checkpoint: dict[str, Any]
+    next_position: tuple[int, int]
+    best_value: float | None
+    solution: tuple[int, list[float], list[float]] | None = None  # (outer, θ, z*)
+    policy: tuple[int, dict[str, Any]] | None = None  # (version, artifact)
+
+
+class Store:
+    """Studies, evaluations, batches, runs, solutions and policies (see the module docstring)."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+
+    # -- studies ---------------------------------------------------------------------------
+    def create_study(self, name: str, spec: dict[str, Any]) -> StudyRow:
+        """Store a new study in status ``queued``."""
+        row = StudyRow(id=str(uuid.uuid4()), name=name, spec=spec, status="queued",
+                       evaluations_done=0, simulations_done=0, policy_version=0,
+                       current_outer=0, current_inner=0)
+        with self.db.session() as s:
+            s.add(row)
+        return row
+
+    def get_study(self, study_id: str) -> StudyRow | None:
+        with self.db.session() as s:
+            return s.get(StudyRow, study_id)
+
+    def list_studies(self, limit: int, offset: int) -> tuple[list[StudyRow], int]:
+        """A page of studies, newest first, and the total count."""
+        with self.db.session() as s:
+            rows = s.scalars(select(StudyRow).order_by(StudyRow.created_at.desc(), StudyRow.id)
+                             .limit(limit).offset(offset)).all()
+            count = s.scalar(select(func.count()).select_from(StudyRow)) or 0
+            return list(rows), int(count)
+
+    def transition(self, study_id: str, from_statuses: Sequence[str], to_status: str,
+                   **fields: Any) -> bool:
+        """Compare-and-set the status; ``True`` when this call made the change."""
+        values: dict[str, Any] = {"status": to_status, "updated_at": utcnow(), **fields}
+        if to_status in ("completed", "failed", "cancelled"):
+            values.setdefault("finished_at", utcnow())
+        with self.db.session() as s:
+            res = s.execute(update(StudyRow).where(StudyRow.id == study_id,
+                                                   StudyRow.status.in_(list(from_statuses)))
+                            .values(**values))
+            return res.rowcount == 1
+
+    def status_of(self, study_id: str) -> str | None:
+        with self.db.session() as s:
+            return s.scalar(select(StudyRow.status).where(StudyRow.id == study_id))
+
+    def active_studies(self) -> list[StudyRow]:
+        """Studies an orchestrator should be driving (``queued`` or ``running``)."""
+        with self.db.session() as s:
+            return list(s.scalars(select(StudyRow).where(StudyRow.status.in_(ACTIVE_STATUSES))
+                                  .order_by(StudyRow.created_at)).all())
+
+    def counts_by_status(self) -> dict[str, int]:
+        with self.db.session() as s:
+            rows = s.execute(select(StudyRow.status, func.count()).group_by(StudyRow.status))
+            return {status: int(n) for status, n in rows}
+
+    # -- leases ----------------------------------------------------------------------------
+    def acquire_lease(self, study_id: str, owner: str, ttl: float,
+                      dead_owner: str | None = None) -> bool:
+        """Take (or keep) the orchestrator lease of an active study and mark it ``running``.
+
+        Succeeds when the lease is free, already ours, expired, or held by ``dead_owner`` (an
+        owner known to be dead, e.g. a process of this host that no longer exists).
+        """
+        now = time.time()
+        free = [StudyRow.lease_owner.is_(None), StudyRow.lease_owner == owner,
+                StudyRow.lease_expires < now]
+        if dead_owner is not None:
+            free.append(StudyRow.lease_owner == dead_owner)
+        with self.db.session() as s:
+            res = s.execute(
+                update(StudyRow)
+                .where(StudyRow.id == study_id, StudyRow.status.in_(ACTIVE_STATUSES), or_(*free))
+                .values(lease_owner=owner, lease_expires=now + ttl, status="running",
+                        started_at=func.coalesce(StudyRow.started_at, utcnow()),
+                        updated_at=utcnow()))
+            return res.rowcount == 1
+
+    def renew_leases(self, study_ids: Iterable[str], owner: str, ttl: float) -> set[str]:
+        """Extend our leases; returns the ids still ours (a missing id was lost)."""
+        ids = list(study_ids)
+        if not ids:
+            return set()
+        with self.db.session() as s:
+            s.execute(update(StudyRow).where(StudyRow.id.in_(ids), StudyRow.lease_owner == owner)
+                      .values(lease_expires=time.time() + ttl))
+            kept = s.scalars(select(StudyRow.id).where(StudyRow.id.in_(ids),
+                                                       StudyRow.lease_owner == owner)).all()
+            return set(kept)
+
+    def release_lease(self, study_id: str, owner: str) -> bool:
+        with self.db.session() as s:
+            res = s.execute(update(StudyRow).where(StudyRow.id == study_id,
+                                                   StudyRow.lease_owner == owner)
+                            .values(lease_owner=None, lease_expires=None))
+            return res.rowcount == 1
+
+    # -- evaluations -----------------------------------------------------------------------
+    def told_evaluations(self, study_id: str) -> list[EvaluationRow]:
+        """Finished (done or failed) evaluations in the order they were told."""
+        with self.db.session() as s:
+            return list(s.scalars(
+                select(EvaluationRow).where(EvaluationRow.study_id == study_id,
+                                            EvaluationRow.status.in_(("done", "failed")))
+                .order_by(EvaluationRow.seq)).all())
+
+    def open_evaluation(self, study_id: str, seq: int, outer: int, inner: int, kind: str,
+                        z: list[float], theta: list[float], seeds: list[int],
+                        batches: list[list[int]]) -> tuple[int, dict[int, BatchRow]]:
+        """Get or create the running evaluation at ``(outer, inner)`` and its batch rows.
+
+        A restarted orchestrator finds the evaluation it was running, with the batches already
+        stored; a stale row whose request differs (another spec) is replaced.
+        """
+        with self.db.session() as s:
+            ev = s.scalar(select(EvaluationRow).where(EvaluationRow.study_id == study_id,
+                                                      EvaluationRow.outer == outer,
+                                                      EvaluationRow.inner == inner))
+            if ev is not None and (ev.status != "running" or ev.seeds != seeds
+                                   or not _close(ev.z, z) or not _close(ev.theta, theta)):
+                s.delete(ev)
+                s.flush()
+                ev = None
+            if ev is None:
+                ev = EvaluationRow(study_id=study_id, seq=seq, outer=outer, inner=inner,
+                                   kind=kind, z=z, theta=theta, seeds=seeds, status="running")
+                s.add(ev)
+                s.flush()
+                for i, b in enumerate(batches):
+                    s.add(BatchRow(evaluation_id=ev.id, batch_index=i, seeds=b,
+                                   status="pending", attempts=0))
+                s.flush()
+            rows = s.scalars(select(BatchRow).where(BatchRow.evaluation_id == ev.id)).all()
+            return ev.id, {b.batch_index: b for b in rows}
+
+    def mark_dispatched(self, evaluation_id: int, batch_index: int) -> int:
+        """Record one more attempt of a batch; returns the attempt count."""
+        with self.db.session() as s:
+            s.execute(update(BatchRow)
+                      .where(BatchRow.evaluation_id == evaluation_id,
+                             BatchRow.batch_index == batch_index, BatchRow.status != "done")
+                      .values(status="dispatched", attempts=BatchRow.attempts + 1,
+                              started_at=utcnow()))
+            return int(s.scalar(select(BatchRow.attempts).where(
+                BatchRow.evaluation_id == evaluation_id,
+                BatchRow.batch_index == batch_index)) or 0)
+
+    def store_batch_result(self, study_id: str, evaluation_id: int, batch_index: int,
+                           results: list[dict[str, float]], worker: str | None,
+                           seconds: float | None, run_offset: int) -> bool:
+        """Store a batch's runs once; ``False`` (and nothing written) if already stored."""
+        now = utcnow()
+        with self.db.session() as s:
+            res = s.execute(update(BatchRow)
+                            .where(BatchRow.evaluation_id == evaluation_id,
+                                   BatchRow.batch_index == batch_index,
+                                   BatchRow.status != "done")
+                            .values(status="done", results=results, worker=worker,
+                                    seconds=seconds, finished_at=now, error=None))
+            if res.rowcount != 1:
+                return False
+            batch = s.scalar(select(BatchRow).where(BatchRow.evaluation_id == evaluation_id,
+                                                    BatchRow.batch_index == batch_index))
+            assert batch is not None
+            for i, (seed, r) in enumerate(zip(batch.seeds, results, strict=True)):
+                s.add(RunRow(evaluation_id=evaluation_id, batch_id=batch.id,
+                             run_index=run_offset + i, seed=int(seed), value=float(r["value"]),
+                             metrics=r))
+            s.execute(update(StudyRow).where(StudyRow.id == study_id)
+                      .values(simulations_done=StudyRow.simulations_done + len(results)))
+            return True
+
+    def batch_failed(self, evaluation_id: int, batch_index: int, error: str) -> None:
+        with self.db.session() as s:
+            s.execute(update(BatchRow)
+                      .where(BatchRow.evaluation_id == evaluation_id,
+                             BatchRow.batch_index == batch_index, BatchRow.status != "done")
+                      .values(status="failed", error=error, finished_at=utcnow()))
+
+    def finish_evaluation(self, study_id: str, evaluation_id: int,
+                          outcome: EvaluationOutcome) -> bool:
+        """Tell an evaluation: its value and checkpoint, the study's progress, and a solution and
+        a policy version when an outer iteration ended. One transaction; compare-and-set on the
+        evaluation being ``running``."""
+        now = utcnow()
+        with self.db.session() as s:
+            ev = s.get(EvaluationRow, evaluation_id)
+            if ev is None:
+                return False
+            res = s.execute(update(EvaluationRow)
+                            .where(EvaluationRow.id == evaluation_id,
+                                   EvaluationRow.status == "running")
+                            .values(value=outcome.value, status=outcome.status,
+                                    error=outcome.error, metrics=outcome.metrics,
+                                    workers=outcome.workers, checkpoint=outcome.checkpoint,
+                                    finished_at=now,
+                                    seconds=(now - ev.started_at).total_seconds()))
+            if res.rowcount != 1:
+                return False
+            study_values: dict[str, Any] = {
+                "evaluations_done": StudyRow.evaluations_done + 1,
+                "current_outer": outcome.next_position[0],
+                "current_inner": outcome.next_position[1],
+                "best_value": outcome.best_value, "updated_at": now,
+            }
+            if outcome.solution is not None:
+                j, theta, z = outcome.solution
+                s.add(SolutionRow(study_id=study_id, outer=j, theta=theta, z=z))
+            if outcome.policy is not None:
+                version, artifact = outcome.policy
+                s.add(PolicyRow(study_id=study_id, version=version, artifact=artifact))
+                study_values["policy_version"] = version
+            s.execute(update(StudyRow).where(StudyRow.id == study_id).values(**study_values))
+            return True
+
+    def evaluations(self, study_id: str, limit: int, offset: int
+                    ) -> tuple[list[EvaluationRow], int]:
+        """A page of a study's evaluations in request order, and the total count."""
+        with self.db.session() as s:
+            rows = s.scalars(select(EvaluationRow).where(EvaluationRow.study_id == study_id)
+                             .order_by(EvaluationRow.seq).limit(limit).offset(offset)).all()
+            count = s.scalar(select(func.count()).select_from(EvaluationRow)
+                             .where(EvaluationRow.study_id == study_id)) or 0
+            return list(rows), int(count)
+
+    def batches(self, evaluation_id: int) -> list[BatchRow]:
+        with self.db.session() as s:
+            return list(s.scalars(select(BatchRow).where(BatchRow.evaluation_id == evaluation_id)
+                                  .order_by(BatchRow.batch_index)).all())
+
+    def runs(self, evaluation_id: int) -> list[RunRow]:
+        with self.db.session() as s:
+            return list(s.scalars(select(RunRow).where(RunRow.evaluation_id == evaluation_id)
+                                  .order_by(RunRow.run_index)).all())
+
+    # -- solutions and policies ------------------------------------------------------------
+    def solutions(self, study_id: str) -> list[SolutionRow]:
+        with self.db.session() as s:
+            return list(s.scalars(select(SolutionRow).where(SolutionRow.study_id == study_id)
+                                  .order_by(SolutionRow.outer)).all())
+
+    def policy(self, study_id: str, version: int | None = None) -> PolicyRow | None:
+        """The latest policy of a study, or version ``version``."""
+        with self.db.session() as s:
+            q = select(PolicyRow).where(PolicyRow.study_id == study_id)
+            if version is None:
+                q = q.order_by(PolicyRow.version.desc()).limit(1)
+            else:
+                q = q.where(PolicyRow.version == version)
+            return s.scalar(q)
+
+    def policy_version(self, study_id: str) -> int | None:
+        """The latest version number (``0``: none yet), ``None`` for an unknown study."""
+        with self.db.session() as s:
+            return s.scalar(select(StudyRow.policy_version).where(StudyRow.id == study_id))
+
+    # -- metrics ---------------------------------------------------------------------------
+    def totals(self) -> dict[str, int]:
+        """Evaluations done, runs stored and batches waiting, across every study."""
+        with self.db.session() as s:
+            evals = s.scalar(select(func.count()).select_from(EvaluationRow)
+                             .where(EvaluationRow.status.in_(("done", "failed")))) or 0
+            runs = s.scalar(select(func.count()).select_from(RunRow)) or 0
+            waiting = s.scalar(select(func.count()).select_from(BatchRow)
+                               .where(BatchRow.status.in_(("pending", "dispatched")))) or 0
+            return {"evaluations": int(evals), "runs": int(runs), "batches_waiting": int(waiting)}
+
+    def ping(self) -> None:
+        """Raise if the database cannot be reached."""
+        with self.db.session() as s:
+            s.execute(select(1))
+
+
+def _close(a: Sequence[float], b: Sequence[float], tol: float = 1e-9) -> bool:
+    return len(a) == len(b) and all(abs(float(x) - float(y)) <= tol for x, y in zip(a, b,
+                                                                                   strict=True))
+
+
+__all__ = ["EvaluationOutcome", "Store"]
