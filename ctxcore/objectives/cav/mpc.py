@@ -1,0 +1,275 @@
+"""The CAV's potential-game MPC of paper eq. (9)–(14), built once per process with CasADi.
+
+Over the horizon ``k = t, …, t+H−1`` the MPC chooses both cars' inputs to minimize the potential
+function eq. (9)::
+
+    Σ_k Σ_{i=1,2} [ω_i1 a_{i,k}² + ω_i2 (v_{i,k+1} − v_ref)²] − ω12 log(p_{1,k+1}² + p_{2,k+1}² + ε)
+
+subject to the dynamics eq. (6), the bounds eq. (7) (``u_min ≤ a_{i,k} ≤ u_max`` for both cars,
+``v_min ≤ v_{1,k+1} ≤ v_max`` for the CAV) and the safety constraint eq. (8)
+``r² − (p_{1,k+1}² + p_{2,k+1}²) ≤ 0``; the CAV applies its first input.
+
+**Formulation.** The states are eliminated by substituting the dynamics (a condensed NLP): the
+only decision variables are the ``2H`` inputs, whose bounds are simple variable bounds; the
+constraints are the ``H`` CAV speeds (linear) and the ``H`` safety constraints. The NLP is built
+with CasADi ``SX`` and solved by IPOPT (exact Hessian, MUMPS), with the initial states and the
+weights as NLP parameters, so one solver serves every step of every run of a process (a
+module-level cache keyed by the horizon and the constants). Each step is warm-started from the
+previous solution shifted one step along the time axis (the last input repeated), primal and dual
+(``lam_x0``/``lam_g0``), with ``warm_start_init_point`` and a small ``mu_init``; the barrier
+parameter is adaptive (Mehrotra-style), which halves the iterations against the monotone
+default. Measured alternatives, rejected: a sparse formulation keeping the states (~4x more
+iterations), a limited-memory Hessian (10x slower, with fallbacks), and ``sqpmethod`` with
+``qrqp`` (seconds per solve on this non-convex problem).
+
+**Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
+more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
+``r² − d_k² ≤ s``, ``s ≥ 0``, with the penalty ``1e4 s² + 1e4 s`` added — and counted as a
+fallback. If that fails too, the CAV brakes at ``u_min`` (limited so its speed stays ``≥ v_min``)
+and the step is counted as a default. A solve never raises.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+SLACK_PENALTY = 1e4
+FEAS_TOL = 1e-6
+_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
+
+_SOLVERS: dict[tuple[Any, ...], dict[str, Any]] = {}
+
+_IPOPT_COMMON: dict[str, Any] = {
+    "ipopt.print_level": 0,
+    "print_time": False,
+    "ipopt.sb": "yes",
+    "ipopt.tol": 1e-6,
+    "ipopt.acceptable_tol": 1e-5,
+    "ipopt.max_iter": 150,
+    "ipopt.constr_viol_tol": 1e-8,
+    "ipopt.mu_strategy": "adaptive",
+}
+
+
+def _build(horizon: int, dt: float, v_ref: float, eps: float, r: float,
+           slack: bool, warm: bool) -> Any:
+    """The condensed NLP of eq. (14) (or its slack version) as a CasADi IPOPT solver."""
+    h = horizon
+    a1 = ca.SX.sym("a1", h)
+    a2 = ca.SX.sym("a2", h)
+    par = ca.SX.sym("par", 9)
+    p1, v1, p2, v2, w11, w12, w21, w22, wsh = (par[i] for i in range(9))
+    cost = 0
+    g_speed = []
+    g_safe = []
+    s = ca.SX.sym("s") if slack else None
+    for k in range(h):
+        p1 = p1 + dt * v1 + 0.5 * dt * dt * a1[k]
+        v1 = v1 + dt * a1[k]
+        p2 = p2 + dt * v2 + 0.5 * dt * dt * a2[k]
+        v2 = v2 + dt * a2[k]
+        d2 = p1 * p1 + p2 * p2
+        cost += (w11 * a1[k] ** 2 + w12 * (v1 - v_ref) ** 2
+                 + w21 * a2[k] ** 2 + w22 * (v2 - v_ref) ** 2 - wsh * ca.log(d2 + eps))
+        g_speed.append(v1)
+        g_safe.append(r * r - d2 - (s if slack else 0))
+    x = ca.vertcat(a1, a2)
+    if slack:
+        x = ca.vertcat(x, s)
+        cost += SLACK_PENALTY * s * s + SLACK_PENALTY * s
+    nlp = {"x": x, "p": par, "f": cost, "g": ca.vertcat(*g_speed, *g_safe)}
+    opts = dict(_IPOPT_COMMON)
+    if warm:
+        opts.update({
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-4,
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.warm_start_slack_bound_push": 1e-6,
+        })
+    return ca.nlpsol("cav_mpc" + ("_slack" if slack else "") + ("_warm" if warm else ""),
+                     "ipopt", nlp, opts)
+
+
+def get_solvers(horizon: int, dt: float, v_ref: float, eps: float, r: float) -> dict[str, Any]:
+    """The cached solvers (``cold``, ``warm``, ``slack``) for these constants, built once."""
+    key = (horizon, float(dt), float(v_ref), float(eps), float(r))
+    entry = _SOLVERS.get(key)
+    if entry is None:
+        entry = {
+            "cold": _build(horizon, dt, v_ref, eps, r, slack=False, warm=False),
+            "warm": _build(horizon, dt, v_ref, eps, r, slack=False, warm=True),
+            "slack": _build(horizon, dt, v_ref, eps, r, slack=True, warm=False),
+        }
+        _SOLVERS[key] = entry
+    return entry
+
+
+@dataclass
+class MPCSolution:
+    """One MPC step: the applied CAV input and the predicted trajectories ``(H+1,)``."""
+
+    a1: np.ndarray
+    a2: np.ndarray
+    p1: np.ndarray
+    v1: np.ndarray
+    p2: np.ndarray
+    v2: np.ndarray
+    status: str
+    mode: str  # "hard" | "slack" | "default"
+    solve_ms: float
+    iterations: int = 0
+
+    @property
+    def u(self) -> float:
+        """The CAV's first input, the one applied (receding horizon)."""
+        return float(self.a1[0])
+
+
+@dataclass
+class CavMPC:
+    """The CAV controller of eq. (14) with its warm-start state (one instance per run)."""
+
+    horizon: int = 20
+    dt: float = 0.2
+    v_min: float = 0.0
+    v_max: float = 0.5
+    u_min: float = -1.0
+    u_max: float = 0.8
+    r: float = 0.2
+    eps: float = 1e-6
+    v_ref: float = 0.5
+    w12: float = 1.0
+    _x: np.ndarray | None = field(default=None, repr=False)
+    _lam_x: np.ndarray | None = field(default=None, repr=False)
+    _lam_g: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self._solvers = get_solvers(self.horizon, self.dt, self.v_ref, self.eps, self.r)
+        h = self.horizon
+        self._lbx = np.full(2 * h, self.u_min)
+        self._ubx = np.full(2 * h, self.u_max)
+        self._lbg = np.concatenate([np.full(h, self.v_min), np.full(h, -np.inf)])
+        self._ubg = np.concatenate([np.full(h, self.v_max), np.zeros(h)])
+
+    def reset(self) -> None:
+        """Forget the warm start (a new run, or a different HDV to consider)."""
+        self._x = self._lam_x = self._lam_g = None
+
+    @staticmethod
+    def _shift(arr: np.ndarray, blocks: int, h: int) -> np.ndarray:
+        out = arr.copy()
+        for b in range(blocks):
+            seg = arr[b * h:(b + 1) * h]
+            out[b * h:(b + 1) * h - 1] = seg[1:]
+            out[(b + 1) * h - 1] = seg[-1]
+        return out
+
+    def _predict(self, x: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, ...]:
+        h = self.horizon
+        p1 = np.empty(h + 1)
+        v1 = np.empty(h + 1)
+        p2 = np.empty(h + 1)
+        v2 = np.empty(h + 1)
+        p1[0], v1[0], p2[0], v2[0] = state
+        dt = self.dt
+        for k in range(h):
+            p1[k + 1] = p1[k] + dt * v1[k] + 0.5 * dt * dt * x[k]
+            v1[k + 1] = v1[k] + dt * x[k]
+            p2[k + 1] = p2[k] + dt * v2[k] + 0.5 * dt * dt * x[h + k]
+            v2[k + 1] = v2[k] + dt * x[h + k]
+        return p1, v1, p2, v2
+
+    def violation(self, x: np.ndarray, state: np.ndarray) -> float:
+        """Largest violation of the bounds eq. (7) and the safety constraint eq. (8)."""
+        h = self.horizon
+        p1, v1, p2, v2 = self._predict(x, state)
+        viol = [
+            np.max(self.u_min - x[:2 * h]), np.max(x[:2 * h] - self.u_max),
+            np.max(self.v_min - v1[1:]), np.max(v1[1:] - self.v_max),
+            np.max(self.r ** 2 - (p1[1:] ** 2 + p2[1:] ** 2)),
+        ]
+        return float(max(0.0, *viol))
+
+    def solve(self, state: np.ndarray | list[float], w1: np.ndarray | list[float],
+              w2: np.ndarray | list[float]) -> MPCSolution:
+        """Solve eq. (14) from ``state = [p1, v1, p2, v2]`` with ``ω1``, ``ω2`` (linear weights).
+
+        Never raises: see the module docstring for the slack and default fallbacks.
+        """
+        h = self.horizon
+        state = np.asarray(state, float)
+        par = np.concatenate([state, np.asarray(w1, float), np.asarray(w2, float), [self.w12]])
+        t0 = time.perf_counter()
+        warm = self._x is not None
+        if warm:
+            x0 = self._shift(self._x, 2, h)
+            args = {"x0": x0, "p": par, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg,
+                    "ubg": self._ubg, "lam_x0": self._shift(self._lam_x, 2, h),
+                    "lam_g0": self._shift(self._lam_g, 2, h)}
+            solver = self._solvers["warm"]
+        else:
+            args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
+                    "lbg": self._lbg, "ubg": self._ubg}
+            solver = self._solvers["cold"]
+        mode = "hard"
+        status, x, lam_x, lam_g, iters = self._call(solver, args)
+        ok = x is not None and status in _OK \
+            and self.violation(x, state) <= FEAS_TOL
+        if not ok and warm:  # a poor warm start: retry cold before softening the problem
+            args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
+                    "lbg": self._lbg, "ubg": self._ubg}
+            status, x, lam_x, lam_g, iters2 = self._call(self._solvers["cold"], args)
+            iters += iters2
+            ok = x is not None and status in _OK \
+                and self.violation(x, state) <= FEAS_TOL
+        if ok:
+            self._x, self._lam_x, self._lam_g = x, lam_x, lam_g
+        else:
+            mode = "slack"
+            x0 = np.zeros(2 * h + 1)
+            if self._x is not None:
+                x0[:2 * h] = self._shift(self._x, 2, h)
+            args = {"x0": x0, "p": par, "lbx": np.append(self._lbx, 0.0),
+                    "ubx": np.append(self._ubx, np.inf), "lbg": self._lbg, "ubg": self._ubg}
+            status, xs, _, _, iters2 = self._call(self._solvers["slack"], args)
+            iters += iters2
+            if xs is not None and status in _OK:
+                x = xs[:2 * h]
+            else:
+                mode = "default"
+                x = self._default(state)
+            self.reset()  # do not warm-start the hard problem from a softened solution
+        ms = (time.perf_counter() - t0) * 1e3
+        p1, v1, p2, v2 = self._predict(x, state)
+        return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
+                           iters)
+
+    def _default(self, state: np.ndarray) -> np.ndarray:
+        """Safe default inputs: the CAV brakes at ``u_min`` (speed kept ≥ v_min), HDV coasts."""
+        h = self.horizon
+        x = np.zeros(2 * h)
+        v = state[1]
+        for k in range(h):
+            a = max(self.u_min, (self.v_min - v) / self.dt)
+            x[k] = min(a, self.u_max)
+            v = v + self.dt * x[k]
+        return x
+
+    @staticmethod
+    def _call(solver: Any, args: dict[str, Any]) -> tuple[str, Any, Any, Any, int]:
+        try:
+            out = solver(**args)
+            st = solver.stats()
+            x = np.asarray(out["x"]).ravel()
+            if not np.all(np.isfinite(x)):
+                return "nonfinite", None, None, None, int(st.get("iter_count", 0))
+            return (str(st.get("return_status", "")), x, np.asarray(out["lam_x"]).ravel(),
+                    np.asarray(out["lam_g"]).ravel(), int(st.get("iter_count", 0)))
+        except Exception as exc:  # noqa: BLE001 - a solver error becomes a fallback
+            return f"error: {exc}", None, None, None, 0
