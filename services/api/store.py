@@ -263,6 +263,15 @@ class Store:
             s.execute(update(StudyRow).where(StudyRow.id == study_id).values(**study_values))
             return True
 
+    def cancel_open_evaluations(self, study_id: str) -> int:
+        """Mark a study's running evaluations ``cancelled`` (their late results are ignored)."""
+        with self.db.session() as s:
+            res = s.execute(update(EvaluationRow)
+                            .where(EvaluationRow.study_id == study_id,
+                                   EvaluationRow.status == "running")
+                            .values(status="cancelled", finished_at=utcnow()))
+            return int(res.rowcount)
+
     def evaluations(self, study_id: str, limit: int, offset: int
                     ) -> tuple[list[EvaluationRow], int]:
         """A page of a study's evaluations in request order, and the total count."""
