@@ -2,8 +2,8 @@
 
 ``Policy.predict(θ)`` returns the adapted parameters ``μ_s(θ)`` with their covariance ``Σ_s(θ)``
 (paper eq. 3) from a JSON artifact holding the training inputs, the precomputed weights
-``W = (K⊗B + σ²I)⁻¹ (Y − m)`` arranged per output, the inverse of the Cholesky factor of
-``K⊗B + σ²I``, the kernel hyperparameters and the normalizations. A controller can load it and
+``W = (K⊗B + I⊗D)⁻¹ (Y − m)`` arranged per output (``D`` the diagonal of per-output noise
+variances; eq. 3 is the case ``D = σ²I``), the inverse of the Cholesky factor of that matrix, the kernel hyperparameters and the normalizations. A controller can load it and
 predict locally, with no torch and no network in its loop.
 """
 
@@ -179,12 +179,13 @@ def export_solution_model(sm: SolutionModel, *, version: int = 0,
             B = model.covar_module.outputscale.reshape(1, 1).numpy()
             means = np.array([float(model.mean_module.constant)])
             Y = model.train_targets.numpy().reshape(-1, 1)
+            noise = model.likelihood.noise.reshape(-1).numpy()
         else:
             data_k = model.covar_module.data_covar_module
             B = model.covar_module.task_covar_module.covar_matrix.to_dense().numpy()
             means = np.array([float(m.constant) for m in model.mean_module.base_means])
             Y = model.train_targets.numpy()
-        noise = float(model.likelihood.noise.reshape(-1)[0])
+            noise = model.likelihood.task_noises.reshape(-1).numpy()
         X = model.train_inputs[0].numpy()
         if isinstance(data_k, DeepKernel):
             layers = [{"weight": m.weight.numpy().tolist(), "bias": m.bias.numpy().tolist()}
@@ -201,14 +202,14 @@ def export_solution_model(sm: SolutionModel, *, version: int = 0,
         "format": FORMAT, "study_id": study_id, "version": version,
         "contexts": sm.contexts.to_list(), "variables": sm.variables.to_list(),
         "model": "single" if B.shape[0] == 1 else "icm", "kernel": kernel,
-        "B": B.tolist(), "noise": noise, "mean_constant": means.tolist(),
+        "B": B.tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
         "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
     }
     # Build K with the same numpy code the policy uses, then the weights and Cholesky factor.
     probe = Policy({**art, "weights": np.zeros((len(X), B.shape[0])).tolist(),
                     "chol_inv": np.eye(len(X) * B.shape[0]).tolist()})
     K = probe._k_star(X)
-    A = np.kron(K, B) + noise * np.eye(K.shape[0] * B.shape[0])
+    A = np.kron(K, B) + np.kron(np.eye(len(K)), np.diag(noise))
     L = np.linalg.cholesky(A)
     Linv = np.linalg.solve(L, np.eye(len(A)))
     alpha = Linv.T @ (Linv @ (Y - means).reshape(-1))

@@ -1,8 +1,9 @@
 """The solution model ``GP_s(θ) → z*`` and the context-sampling criteria (paper §III-C).
 
 One output: a ``SingleTaskGP``. Several outputs: BoTorch's ``KroneckerMultiTaskGP``, the ICM
-kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)`` of full rank, learned, and one
-shared noise ``σ_n² I`` as in eq. (3). The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
+kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)`` of full rank, learned, and a
+learned noise variance per output (eq. 3 has one shared ``σ_n²``; outputs of different
+precision are common, e.g. one controller weight pinned down and another barely identifiable). The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
 (an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with Adam).
 
 Inputs are the contexts normalized to the unit cube; outputs are ``z*`` normalized to the unit
@@ -65,14 +66,26 @@ def joint_covariance(model: Model, X: Tensor) -> Tensor:
     return cov.reshape(*X.shape[:-2], q, q)
 
 
+def observation_noise(model: Model) -> Tensor:
+    """The ``Q`` per-output noise variances of a solution model (standardized units)."""
+    lik = model.likelihood
+    noise = lik.task_noises if hasattr(lik, "task_noises") else lik.noise
+    return noise.reshape(-1)
+
+
 class PosteriorLogDet(AcquisitionFunction):
-    """``log det Σ_s(θ)``: the conditional entropy of the solution at θ up to constants (eq. 9)."""
+    """``log det (Σ_s(θ) + D)``: the conditional entropy of a new solution observed at θ (eq. 9).
+
+    The entropy of the *observation* ``z*(θ) = f(θ) + ε`` includes its noise ``D``; then the
+    criterion equals the information gain ``½ log det(I + D⁻¹ Σ_s(θ))`` plus a constant, the
+    greedy entropy-maximizing design of Le et al. When ``Σ_s ≫ D`` it is ``log det Σ_s(θ)``.
+    """
 
     @t_batch_mode_transform(expected_q=1)
     def forward(self, X: Tensor) -> Tensor:
         cov = joint_covariance(self.model, X)
-        eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
-        return torch.logdet(cov + LOGDET_JITTER * eye)
+        noise = observation_noise(self.model) + LOGDET_JITTER
+        return torch.logdet(cov + torch.diag_embed(noise.expand(cov.shape[:-1])))
 
 
 class PosteriorTrace(AcquisitionFunction):
@@ -132,7 +145,7 @@ class SolutionModel:
         else:
             noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)
             likelihood = MultitaskGaussianLikelihood(
-                num_tasks=self.q, rank=0, has_task_noise=False, noise_prior=noise_prior,
+                num_tasks=self.q, rank=0, has_global_noise=False, noise_prior=noise_prior,
                 noise_constraint=GreaterThan(1e-6, transform=None,
                                              initial_value=noise_prior.mode),
             )
