@@ -1,0 +1,31 @@
+"""Service errors; the app turns each into its HTTP status with a ``detail`` message."""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """Base of the errors a request can cause."""
+
+    status_code = 400
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+class NotFound(ServiceError):
+    """The study (or version) does not exist."""
+
+    status_code = 404
+
+
+class Conflict(ServiceError):
+    """The request does not fit the study's state (a lifecycle transition, no policy yet)."""
+
+    status_code = 409
+
+
+class Invalid(ServiceError):
+    """A parameter is malformed (e.g. a context of the wrong length)."""
+
+    status_code = 422

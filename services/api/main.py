@@ -1,0 +1,111 @@
+"""The app factory: ``create_app(settings)`` composes routers; the lifespan builds the engine,
+executor, orchestrator and caches (never at import time), and resumes interrupted studies."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from services.api.db import Database, upgrade
+from services.api.deps import AppContext
+from services.api.errors import ServiceError
+from services.api.executors import build_executor
+from services.api.metrics import ServiceMetrics
+from services.api.orchestrator import Orchestrator
+from services.api.policy_cache import PolicyCache
+from services.api.routers import health, plots, policy, studies
+from services.api.service import StudyService
+from services.api.settings import Settings
+from services.api.store import Store
+
+log = logging.getLogger("ctx.api")
+
+
+@dataclass
+class Engine:
+    """The running parts of a service instance (also used by ``ctx run`` without HTTP)."""
+
+    db: Database
+    store: Store
+    orchestrator: Orchestrator
+    service: StudyService
+    metrics: ServiceMetrics
+
+    def close(self) -> None:
+        """Stop the runners (studies stay resumable), then the executor and the engine."""
+        self.orchestrator.shutdown()
+        self.orchestrator.executor.close()
+        self.db.dispose()
+
+
+def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
+                 scan_orphans: bool = True) -> Engine:
+    """Upgrade the schema, build store, executor, orchestrator and service, and start them."""
+    if migrate:
+        upgrade(settings.database_url)
+    db = Database(settings.database_url)
+    store = Store(db)
+    executor = build_executor(settings)
+    orchestrator = Orchestrator(store, executor, lease_ttl=settings.lease_ttl,
+                                batch_attempts=settings.batch_attempts,
+                                scan_orphans=scan_orphans)
+    cache = PolicyCache(store, ttl=settings.policy_cache_ttl)
+    metrics = ServiceMetrics(store)
+    orchestrator.on_policy(cache.publish)
+    orchestrator.on_batch(metrics.batch_seconds.observe)
+    service = StudyService(store, orchestrator, cache, metrics)
+    orchestrator.start()
+    if settings.resume_on_start if resume is None else resume:
+        resumed = orchestrator.resume_all()
+        if resumed:
+            log.info("resumed %d studies: %s", len(resumed), ", ".join(resumed))
+    return Engine(db, store, orchestrator, service, metrics)
+
+
+def _field(loc: tuple[object, ...]) -> str:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header"):
+        parts = parts[1:]
+    return ".".join(parts) or "spec"
+
+
+async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 whose body names each offending field: ``{"detail": "...", "errors": [...]}``."""
+    errors = [{"field": _field(tuple(e["loc"])),
+               "message": str(e["msg"]).removeprefix("Value error, "), "type": e["type"]}
+              for e in exc.errors()]
+    detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+    return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
+
+
+async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+    return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The FastAPI app; everything stateful is built in its lifespan from ``settings``."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        cfg = settings or Settings()
+        engine = start_engine(cfg)
+        app.state.ctx = AppContext(settings=cfg, db=engine.db, service=engine.service,
+                                   metrics=engine.metrics)
+        try:
+            yield
+        finally:
+            engine.close()
+
+    app = FastAPI(title="ctx experiment service", version="0.1.0", lifespan=lifespan,
+                  description="Contextual BO studies, their evaluations and the learned policy.")
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(ServiceError, _service_error)  # type: ignore[arg-type]
+    for module in (studies, policy, plots, health):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,1 @@
+"""One router module per resource; ``services.api.main`` composes them."""

@@ -1,0 +1,37 @@
+"""The policy: its artifact, and ``/policy`` answers for controllers (cached numpy policy)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query
+
+from services.api import schemas
+from services.api.deps import PolicyAuth, ServiceDep
+
+router = APIRouter(tags=["policy"])
+
+Version = Annotated[int | None, Query(ge=0, description="pin a policy version")]
+
+
+@router.get("/studies/{study_id}/policy", response_model=dict[str, Any])
+def get_policy_artifact(study_id: str, service: ServiceDep, version: Version = None
+                        ) -> dict[str, Any]:
+    """The policy artifact (JSON for ``ctxcore.Policy.from_json``), latest or ``?version=N``."""
+    return service.policy_artifact(study_id, version)
+
+
+@router.get("/policy/{study_id}", response_model=schemas.PolicyAnswer, dependencies=[PolicyAuth])
+async def get_policy(study_id: str, service: ServiceDep,
+                     context: Annotated[str, Query(description="comma-separated values")],
+                     version: Version = None) -> schemas.PolicyAnswer:
+    """Adapted parameters for one context, ``?context=a,b`` in the spec's context order."""
+    return service.predict_one(study_id, context, version)
+
+
+@router.post("/policy/{study_id}", response_model=schemas.PolicyBatchAnswer,
+             dependencies=[PolicyAuth])
+async def post_policy(study_id: str, body: schemas.PolicyBatchRequest, service: ServiceDep,
+                      version: Version = None) -> schemas.PolicyBatchAnswer:
+    """Adapted parameters for each context of the body."""
+    return service.predict(study_id, body.contexts, version)

@@ -1,0 +1,67 @@
+"""``/studies``: create, list, read, lifecycle, evaluations, solutions."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+
+from ctxcore.spec import StudySpec
+from services.api import schemas
+from services.api.deps import ServiceDep, WriteAuth
+
+router = APIRouter(prefix="/studies", tags=["studies"])
+
+Limit = Annotated[int, Query(ge=1, le=1000)]
+Offset = Annotated[int, Query(ge=0)]
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.StudyCreated,
+             dependencies=[WriteAuth])
+def create_study(spec: StudySpec, service: ServiceDep) -> schemas.StudyCreated:
+    """Validate a spec, store it and start it."""
+    return service.create(spec)
+
+
+@router.get("", response_model=schemas.StudiesPublic)
+def list_studies(service: ServiceDep, limit: Limit = 100, offset: Offset = 0
+                 ) -> schemas.StudiesPublic:
+    """Studies, newest first."""
+    return service.list(limit, offset)
+
+
+@router.get("/{study_id}", response_model=schemas.StudyPublic)
+def get_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
+    """Status, progress, policy version and error of one study."""
+    return service.get(study_id)
+
+
+@router.post("/{study_id}/pause", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+def pause_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
+    """Pause after the evaluation in flight; 409 unless queued or running."""
+    return service.pause(study_id)
+
+
+@router.post("/{study_id}/resume", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+def resume_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
+    """Resume a paused study; 409 unless paused."""
+    return service.resume(study_id)
+
+
+@router.post("/{study_id}/cancel", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+def cancel_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
+    """Cancel at once; 409 when already completed, failed or cancelled."""
+    return service.cancel(study_id)
+
+
+@router.get("/{study_id}/evaluations", response_model=schemas.EvaluationsPublic)
+def list_evaluations(study_id: str, service: ServiceDep, limit: Limit = 100,
+                     offset: Offset = 0) -> schemas.EvaluationsPublic:
+    """Every evaluation in request order, paged."""
+    return service.evaluations(study_id, limit, offset)
+
+
+@router.get("/{study_id}/solutions", response_model=schemas.SolutionsPublic)
+def list_solutions(study_id: str, service: ServiceDep) -> schemas.SolutionsPublic:
+    """The ``(θ_j, z*_j)`` pairs of the outer loop."""
+    return service.solutions(study_id)

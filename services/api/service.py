@@ -1,0 +1,202 @@
+"""The study service: every operation behind the REST routes (one call per route).
+
+Routes validate input and shape output; this class holds the logic: lifecycle transitions as
+compare-and-set updates (a refused transition is a 409), reads for the views, and the /policy
+predictions from the cache.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from ctxcore.errors import SpecError
+from ctxcore.plots import policy_png
+from ctxcore.policy import Policy
+from ctxcore.spec import StudySpec
+from services.api import schemas
+from services.api.errors import Conflict, Invalid, NotFound
+from services.api.executors import broker_status
+from services.api.metrics import ServiceMetrics
+from services.api.models import ACTIVE_STATUSES, EvaluationRow, StudyRow
+from services.api.orchestrator import Orchestrator
+from services.api.policy_cache import PolicyCache
+from services.api.store import Store
+
+
+def _named(names: Sequence[str], values: Sequence[float]) -> dict[str, float]:
+    return {n: float(v) for n, v in zip(names, values, strict=True)}
+
+
+def study_public(row: StudyRow) -> schemas.StudyPublic:
+    """The public view of a study row, with its progress."""
+    spec = row.spec
+    outer_total = int(spec["outer"]["iterations"])
+    inner_k, inner_n0 = int(spec["inner"]["iterations"]), int(spec["inner"]["initial"])
+    j = min(row.current_outer, outer_total - 1)
+    complete = row.current_outer >= outer_total
+    inner_total = inner_k + (inner_n0 if j == 0 else 0)
+    sims = int(spec["objective"]["simulations"])
+    evaluations_total = inner_n0 + outer_total * inner_k
+    progress = schemas.Progress(
+        outer=j + 1, outer_total=outer_total,
+        inner=inner_total if complete else row.current_inner, inner_total=inner_total,
+        evaluations=row.evaluations_done, evaluations_total=evaluations_total,
+        simulations=row.simulations_done, simulations_total=evaluations_total * sims)
+    return schemas.StudyPublic(
+        id=row.id, name=row.name, status=row.status, progress=progress,
+        policy_version=row.policy_version, best_value=row.best_value, error=row.error,
+        created_at=row.created_at, updated_at=row.updated_at, started_at=row.started_at,
+        finished_at=row.finished_at, spec=spec)
+
+
+class StudyService:
+    """Operations on studies over a store, an orchestrator and a policy cache."""
+
+    def __init__(self, store: Store, orchestrator: Orchestrator, cache: PolicyCache,
+                 metrics: ServiceMetrics) -> None:
+        self.store = store
+        self.orchestrator = orchestrator
+        self.cache = cache
+        self.metrics = metrics
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def create(self, spec: StudySpec) -> schemas.StudyCreated:
+        """Store a study and start driving it."""
+        row = self.store.create_study(spec.name, spec.model_dump(mode="json"))
+        self.orchestrator.drive(row.id)
+        return schemas.StudyCreated(id=row.id, status=row.status)
+
+    def _row(self, study_id: str) -> StudyRow:
+        row = self.store.get_study(study_id)
+        if row is None:
+            raise NotFound(f"no study {study_id}")
+        return row
+
+    def get(self, study_id: str) -> schemas.StudyPublic:
+        return study_public(self._row(study_id))
+
+    def list(self, limit: int, offset: int) -> schemas.StudiesPublic:
+        rows, count = self.store.list_studies(limit, offset)
+        return schemas.StudiesPublic(data=[study_public(r) for r in rows], count=count)
+
+    def _transition(self, study_id: str, allowed: Sequence[str], to: str, verb: str) -> None:
+        if not self.store.transition(study_id, allowed, to):
+            status = self._row(study_id).status
+            raise Conflict(f"cannot {verb} a study that is {status} (only when "
+                           f"{' or '.join(allowed)})")
+
+    def pause(self, study_id: str) -> schemas.StudyPublic:
+        """Pause after the evaluation in flight (queued or running → paused)."""
+        self._transition(study_id, ACTIVE_STATUSES, "paused", "pause")
+        return self.get(study_id)
+
+    def resume(self, study_id: str) -> schemas.StudyPublic:
+        """Resume a paused study (→ queued, then running when an orchestrator takes it)."""
+        self._transition(study_id, ("paused",), "queued", "resume")
+        self.orchestrator.drive(study_id)
+        return self.get(study_id)
+
+    def cancel(self, study_id: str) -> schemas.StudyPublic:
+        """Cancel: stop at once, also while waiting on batches; the study cannot resume."""
+        self._transition(study_id, (*ACTIVE_STATUSES, "paused"), "cancelled", "cancel")
+        self.orchestrator.interrupt(study_id, "cancelled")
+        self.store.cancel_open_evaluations(study_id)
+        return self.get(study_id)
+
+    # -- views -----------------------------------------------------------------------------
+    def evaluations(self, study_id: str, limit: int, offset: int) -> schemas.EvaluationsPublic:
+        row = self._row(study_id)
+        ctx = [c["name"] for c in row.spec["contexts"]]
+        var = [v["name"] for v in row.spec["variables"]]
+        evs, count = self.store.evaluations(study_id, limit, offset)
+        return schemas.EvaluationsPublic(data=[self._evaluation(e, ctx, var) for e in evs],
+                                         count=count, limit=limit, offset=offset)
+
+    @staticmethod
+    def _evaluation(e: EvaluationRow, ctx: Sequence[str], var: Sequence[str]
+                    ) -> schemas.EvaluationPublic:
+        runs = len(e.seeds) if e.status == "done" else 0
+        return schemas.EvaluationPublic(
+            outer=e.outer, inner=e.inner, kind=e.kind, context=_named(ctx, e.theta),
+            variables=_named(var, e.z), value=e.value, metrics=e.metrics, status=e.status,
+            error=e.error, runs=runs, workers=e.workers or [], started_at=e.started_at,
+            finished_at=e.finished_at, seconds=e.seconds)
+
+    def solutions(self, study_id: str) -> schemas.SolutionsPublic:
+        row = self._row(study_id)
+        ctx = [c["name"] for c in row.spec["contexts"]]
+        var = [v["name"] for v in row.spec["variables"]]
+        sols = self.store.solutions(study_id)
+        return schemas.SolutionsPublic(data=[schemas.SolutionPublic(
+            outer=s.outer, context=_named(ctx, s.theta), variables=_named(var, s.z))
+            for s in sols], count=len(sols))
+
+    def policy_artifact(self, study_id: str, version: int | None) -> dict:
+        """The stored artifact (latest or ``version``)."""
+        row = self.store.policy(study_id, version)
+        if row is None:
+            self._row(study_id)
+            if version is None:
+                raise Conflict(f"study {study_id} has no policy yet")
+            raise NotFound(f"study {study_id} has no policy version {version}")
+        return row.artifact
+
+    def plot(self, study_id: str) -> bytes:
+        """PNG of the latest policy (see :func:`ctxcore.plots.policy_png`)."""
+        return policy_png(self.cache.get(study_id))
+
+    # -- health ----------------------------------------------------------------------------
+    def health(self) -> schemas.Health:
+        """Reachability of the database and the broker."""
+        try:
+            self.store.ping()
+            database = "ok"
+        except Exception as exc:  # noqa: BLE001 - reported, not raised
+            database = f"error: {type(exc).__name__}: {exc}"
+        broker = broker_status(self.orchestrator.executor)
+        ok = database == "ok" and broker in ("ok", "local")
+        return schemas.Health(status="ok" if ok else "degraded", database=database, broker=broker)
+
+    # -- /policy ---------------------------------------------------------------------------
+    def predict(self, study_id: str, contexts: Sequence[Sequence[float]],
+                version: int | None = None) -> schemas.PolicyBatchAnswer:
+        """Adapted parameters for each context, from the cached numpy policy."""
+        t0 = time.perf_counter()
+        policy = self.cache.get(study_id, version)
+        answers = _predict(policy, study_id, contexts)
+        self.metrics.policy_seconds.observe(time.perf_counter() - t0)
+        return schemas.PolicyBatchAnswer(study_id=study_id, policy_version=policy.version,
+                                         results=answers)
+
+    def predict_one(self, study_id: str, context: str, version: int | None = None
+                    ) -> schemas.PolicyAnswer:
+        """``GET /policy/{id}?context=a,b``: parse the comma-separated context, predict."""
+        try:
+            values = [float(v) for v in context.split(",")]
+        except ValueError:
+            raise Invalid(f"context: {context!r} is not a comma-separated list of numbers") \
+                from None
+        return self.predict(study_id, [values], version).results[0]
+
+
+def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]
+             ) -> list[schemas.PolicyAnswer]:
+    d = policy.contexts.dim
+    for i, c in enumerate(contexts):
+        if len(c) != d:
+            raise Invalid(f"contexts.{i}: expected {d} values "
+                          f"({', '.join(policy.contexts.names)}), got {len(c)}")
+    arr = np.asarray(contexts, float)
+    try:
+        pred = policy.predict(arr)
+    except SpecError as exc:
+        raise Invalid(f"context: {exc}") from None
+    cn, vn = policy.contexts.names, policy.variables.names
+    in_domain = np.atleast_1d(pred.in_domain)
+    return [schemas.PolicyAnswer(study_id=study_id, policy_version=policy.version,
+                                 context=_named(cn, arr[i]), variables=_named(vn, pred.mean[i]),
+                                 std=_named(vn, pred.std[i]), in_domain=bool(in_domain[i]))
+            for i in range(len(arr))]
