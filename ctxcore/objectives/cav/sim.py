@@ -196,7 +196,9 @@ def simulate(params: CavParams, z: np.ndarray, theta: np.ndarray, seed: int, *,
             t0 = time.perf_counter()
             estimator.make_step(HdvObservation(p[0], v[0], p[j], v[j], A[j, k]))
             irl_ms.append((time.perf_counter() - t0) * 1e3)
-        considered[k], modes.append(sol.mode), mpc_ms.__setitem__(k, sol.solve_ms)
+        considered[k] = j
+        modes.append(sol.mode)
+        mpc_ms[k] = sol.solve_ms
         theta_used[k], z_used[k] = th, zk
         P[:, k + 1] = p + dt * v + 0.5 * dt * dt * A[:, k]
         V[:, k + 1] = v + dt * A[:, k]
