@@ -131,26 +131,28 @@ class SolutionModel:
             return DeepKernel(d)
         return base_kernel(self.kernel, None, d)
 
+    def _new_model(self, X: Tensor, Y: Tensor) -> Model:
+        kernel = self._data_kernel()
+        if self.q == 1:
+            return SingleTaskGP(X, Y, covar_module=scaled(kernel),
+                                outcome_transform=Standardize(m=1))
+        noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)
+        likelihood = MultitaskGaussianLikelihood(
+            num_tasks=self.q, rank=0, has_global_noise=False, noise_prior=noise_prior,
+            noise_constraint=GreaterThan(1e-6, transform=None, initial_value=noise_prior.mode),
+        )
+        return KroneckerMultiTaskGP(X, Y, likelihood=likelihood, data_covar_module=kernel,
+                                    rank=self.q, outcome_transform=Standardize(m=self.q))
+
     def _build(self, init_seed: int | None = None) -> Model:
         if self.n == 0:
             raise NotFittedError("the solution model has no data yet")
         X = torch.tensor(np.array(self.thetas), dtype=DTYPE)
         Y = torch.tensor(np.array(self.zs), dtype=DTYPE)
-        # The DKL network's initial weights are the only random part of a model's construction.
+        # Construction is random (the DKL network's weights, the ICM factor W of B = WWᵀ + v):
+        # seed all of it.
         with torch_seed(0 if init_seed is None else init_seed):
-            kernel = self._data_kernel()
-        if self.q == 1:
-            model: Model = SingleTaskGP(X, Y, covar_module=scaled(kernel),
-                                        outcome_transform=Standardize(m=1))
-        else:
-            noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)
-            likelihood = MultitaskGaussianLikelihood(
-                num_tasks=self.q, rank=0, has_global_noise=False, noise_prior=noise_prior,
-                noise_constraint=GreaterThan(1e-6, transform=None,
-                                             initial_value=noise_prior.mode),
-            )
-            model = KroneckerMultiTaskGP(X, Y, likelihood=likelihood, data_covar_module=kernel,
-                                         rank=self.q, outcome_transform=Standardize(m=self.q))
+            model = self._new_model(X, Y)
         model.to(DTYPE)
         if self.params is not None:
             set_params(model, self.params)

@@ -1,0 +1,197 @@
+"""GP models against the paper's equations computed by hand in numpy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ctxcore import Box, Policy
+from ctxcore.models.common import DTYPE, get_params
+from ctxcore.models.solution import SolutionModel, joint_covariance
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.policy import export_solution_model
+
+
+def matern32(x1: np.ndarray, x2: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    d = np.sqrt((((x1[:, None, :] - x2[None, :, :]) / ls) ** 2).sum(-1))
+    return (1 + np.sqrt(3) * d) * np.exp(-np.sqrt(3) * d)
+
+
+def fitted_surrogate(n: int = 25, seed: int = 0) -> Surrogate:
+    variables = Box.from_bounds([(-1, 2), (0, 1)], names=["z1", "z2"])
+    contexts = Box.from_bounds([(0, 2)], names=["t"])
+    s = Surrogate(variables, contexts)
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        z = variables.from_unit(rng.random(2))
+        t = contexts.from_unit(rng.random(1))
+        s.add(z, t, -float((z[0] - np.sin(2 * t[0])) ** 2 + 0.5 * z[1]) + 0.01 * rng.normal(), 0)
+    s.fit(seed=1)
+    return s
+
+
+def test_surrogate_posterior_equals_eq1():
+    """μ* = K*(K+σ²I)⁻¹Y and σ*² = K** − K*(K+σ²I)⁻¹K*ᵀ (eq. 1) from the fitted hyperparameters."""
+    s = fitted_surrogate()
+    m = s.model
+    ls_z = m.covar_module.base_kernel.kernels[0].lengthscale.detach().numpy().ravel()
+    ls_t = m.covar_module.base_kernel.kernels[1].lengthscale.detach().numpy().ravel()
+    scale = float(m.covar_module.outputscale.detach())
+    noise = float(m.likelihood.noise)
+    const = float(m.mean_module.constant)
+    X = np.array(s.X)
+    y = np.asarray(s.y)
+    y_mean, y_std = y.mean(), y.std(ddof=1)
+    Y = (y - y_mean) / y_std
+
+    def k(a, b):
+        return scale * matern32(a[:, :2], b[:, :2], ls_z) * matern32(a[:, 2:], b[:, 2:], ls_t)
+
+    Xs = np.random.default_rng(5).random((7, 3))
+    A = k(X, X) + noise * np.eye(len(X))
+    Ks = k(Xs, X)
+    mu = const + Ks @ np.linalg.solve(A, Y - const)
+    var = scale - np.einsum("ij,ji->i", Ks, np.linalg.solve(A, Ks.T))
+    z = s.variables.from_unit(Xs[:, :2])
+    t = s.contexts.from_unit(Xs[:, 2:])
+    mean, variance = s.predict(z, t)
+    np.testing.assert_allclose(mean, y_mean + y_std * mu, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(variance, y_std**2 * var, rtol=1e-7, atol=1e-12)
+
+
+def test_surrogate_kernel_is_a_product():
+    """κ((z,θ),(z',θ')) = κ_z(z,z')·κ_θ(θ,θ')·s²: pairs differing only in z, or only in θ."""
+    s = fitted_surrogate()
+    kern = s.model.covar_module
+    a = torch.tensor([[0.2, 0.3, 0.1]], dtype=DTYPE)
+    z_only = torch.tensor([[0.7, 0.9, 0.1]], dtype=DTYPE)
+    t_only = torch.tensor([[0.2, 0.3, 0.8]], dtype=DTYPE)
+    both = torch.tensor([[0.7, 0.9, 0.8]], dtype=DTYPE)
+    with torch.no_grad():
+        s2 = float(kern.outputscale)
+        kz = float(kern(a, z_only).to_dense()) / s2
+        kt = float(kern(a, t_only).to_dense()) / s2
+        kb = float(kern(a, both).to_dense()) / s2
+        ls_z = kern.base_kernel.kernels[0].lengthscale.numpy().ravel()
+    assert kb == pytest.approx(kz * kt, rel=1e-12)
+    assert kz == pytest.approx(matern32(a[:, :2].numpy(), z_only[:, :2].numpy(), ls_z)[0, 0],
+                               rel=1e-10)
+    assert 0 < kz < 1 and 0 < kt < 1
+
+
+def test_surrogate_cap_fifo_and_density():
+    v = Box.from_bounds([(0, 1)])
+    c = Box.from_bounds([(0, 1)])
+    fifo = Surrogate(v, c, max_points=10, replacement="fifo")
+    for i in range(12):
+        fifo.add(np.array([i / 12]), np.array([0.5]), float(i), outer=i // 4)
+    assert fifo.n == 10 and fifo.y[0] == 2.0  # the two oldest went first
+
+    dens = Surrogate(v, c, max_points=10, replacement="density")
+    values = [5.0, 1.0, 3.0, 4.0, 2.0, 0.5, 6.0, 7.0, 8.0, 9.0]  # outer 0 has 6 points, 1 has 4
+    outers = [0, 0, 0, 0, 0, 0, 1, 1, 1, 1]
+    for val, o in zip(values, outers, strict=True):
+        dens.add(np.array([val / 10]), np.array([o / 2]), val, outer=o)
+    evicted = dens.add(np.array([0.3]), np.array([1.0]), 10.0, outer=2)
+    assert evicted == 5 and 0.5 not in dens.y  # worst point of the densest context
+    assert dens.outer.count(0) == 5 and dens.n == 10
+    # The current context is spared while another exists.
+    for _ in range(6):
+        dens.add(np.array([0.9]), np.array([1.0]), -100.0, outer=2)
+    assert dens.outer.count(2) == 7
+
+
+def make_solution_model(kernel: str, q: int, n: int = 20, seed: int = 0) -> SolutionModel:
+    contexts = Box.from_bounds([(-2, 2), (0, 4)], names=["a", "b"])
+    variables = Box.from_bounds([(-2, 2)] * q, prefix="w")
+    sm = SolutionModel(contexts, variables, kernel=kernel, dkl_steps=60)
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        t = contexts.from_unit(rng.random(2))
+        z = np.array([np.sin(t[0]) + 0.3 * t[1] - 0.6, 0.8 * np.sin(t[0]) - 0.1 * t[1]])[:q]
+        sm.add(t, np.clip(z + 0.02 * rng.normal(size=q), -2, 2))
+    sm.fit(seed=3)
+    return sm
+
+
+def test_icm_covariance_equals_eq3_by_hand():
+    """Σ* = B⊗K** − (B⊗K*)(B⊗K + D⊗I)⁻¹(B⊗K*)ᵀ (eq. 3, task-major order) from B and K."""
+    sm = make_solution_model("matern32", 2)
+    m = sm.model
+    with torch.no_grad():
+        B = m.covar_module.task_covar_module.covar_matrix.to_dense().numpy()
+        ls = m.covar_module.data_covar_module.lengthscale.numpy().ravel()
+        D = m.likelihood.task_noises.numpy().ravel()
+    X = np.array(sm.thetas)
+    n = len(X)
+    assert np.linalg.matrix_rank(B) == 2  # full rank, learned
+    Xs = np.random.default_rng(9).random((4, 2))
+    with torch.no_grad():
+        cov = joint_covariance(m, torch.tensor(Xs, dtype=DTYPE).unsqueeze(-2)).numpy()
+    KM = np.kron(B, matern32(X, X, ls)) + np.kron(np.diag(D), np.eye(n))
+    for i, x in enumerate(Xs):
+        ks = np.kron(B, matern32(x[None], X, ls))  # Q x NQ
+        sigma = B - ks @ np.linalg.solve(KM, ks.T)
+        np.testing.assert_allclose(cov[i], sigma, rtol=1e-7, atol=1e-12)
+        assert abs(sigma[0, 1]) > 1e-6  # the ICM correlation is in it
+
+
+@pytest.mark.parametrize("kernel", ["matern32", "rbf", "dkl"])
+@pytest.mark.parametrize("q", [1, 2])
+def test_policy_numpy_equals_torch_posterior(kernel, q):
+    sm = make_solution_model(kernel, q)
+    policy = Policy(export_solution_model(sm, version=3, study_id="abc"))
+    thetas = np.random.default_rng(2).uniform([-2, 0], [2, 4], size=(25, 2))
+    mean_t, cov_t = sm.posterior(thetas)
+    pred = policy.predict(thetas, clip=False)
+    np.testing.assert_allclose(pred.mean, mean_t, atol=1e-6)
+    np.testing.assert_allclose(pred.cov, cov_t, atol=1e-6)
+    np.testing.assert_allclose(pred.std, np.sqrt(np.diagonal(cov_t, axis1=1, axis2=2)), atol=1e-6)
+    one = policy.predict(thetas[0], clip=False)
+    assert one.mean.shape == (q,) and one.cov.shape == (q, q) and one.in_domain is True
+    np.testing.assert_allclose(one.mean, mean_t[0], atol=1e-6)
+
+
+def test_policy_json_round_trip_and_domain():
+    sm = make_solution_model("matern32", 2)
+    policy = Policy(export_solution_model(sm, version=7, study_id="s1"))
+    text = policy.to_json()
+    back = Policy.from_json(text)
+    assert json.loads(text)["format"] == "ctx-policy/1" and back.version == 7
+    assert back.study_id == "s1"
+    thetas = np.array([[0.3, 1.0], [5.0, 1.0], [-2.0, 4.0]])
+    a, b = policy.predict(thetas), back.predict(thetas)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
+    assert b.in_domain.tolist() == [True, False, True]
+    assert np.all(b.mean >= -2) and np.all(b.mean <= 2)  # clipped into the variable box
+    ctx, sol = back.solutions
+    assert ctx.shape == (20, 2) and sol.shape == (20, 2)
+
+
+def test_policy_rejects_bad_contexts():
+    from ctxcore.errors import SpecError
+
+    policy = Policy(export_solution_model(make_solution_model("matern32", 1)))
+    with pytest.raises(SpecError, match="2 values"):
+        policy.predict([1.0, 2.0, 3.0])
+    with pytest.raises(SpecError, match="finite"):
+        policy.predict([np.nan, 1.0])
+    with pytest.raises(SpecError, match="not a ctx policy"):
+        Policy.from_json('{"format": "other"}')
+
+
+def test_dkl_fit_is_seeded_and_warm_started():
+    a = make_solution_model("dkl", 2, seed=4)
+    b = make_solution_model("dkl", 2, seed=4)
+    pa, pb = get_params(a.model), get_params(b.model)
+    assert pa.keys() == pb.keys()
+    for key in pa:
+        np.testing.assert_array_equal(np.asarray(pa[key]), np.asarray(pb[key]))
+    assert any("feature_extractor" in k for k in pa)
+    # The network has 3 hidden layers of 64 units.
+    widths = [np.asarray(v).shape for k, v in pa.items() if k.endswith("weight")]
+    assert widths == [(64, 2), (64, 64), (64, 64), (2, 64)]
