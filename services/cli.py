@@ -8,6 +8,7 @@ from __future__ import annotations
 import runpy
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import typer
 
@@ -15,10 +16,101 @@ app = typer.Typer(help="ctx: learn and serve controller adaptation policies with
                   no_args_is_help=True, add_completion=False)
 
 
-
 @app.callback()
 def main() -> None:
     """ctx: learn and serve controller adaptation policies with contextual BO."""
+
+
+def _fail(message: str, code: int = 2) -> NoReturn:
+    """Print a user error (no traceback) and exit."""
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+@app.command()
+def serve(host: str = typer.Option(None, help="bind address (default CTX_HOST or 127.0.0.1)"),
+          port: int = typer.Option(None, help="port (default CTX_PORT or 8000)"),
+          log_level: str = typer.Option("info", help="uvicorn log level")) -> None:
+    """Serve the REST API (uvicorn); configuration from the CTX_* environment."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from services.api.settings import Settings
+
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        _fail(f"bad configuration: {exc}")
+    uvicorn.run("services.api.main:create_app", factory=True, host=host or settings.host,
+                port=port or settings.port, log_level=log_level)
+
+
+@app.command()
+def worker(concurrency: int = typer.Option(None, "-c", "--concurrency",
+                                           help="worker processes (default: CPU count)"),
+           loglevel: str = typer.Option("INFO", help="Celery log level"),
+           name: str = typer.Option(None, "-n", "--hostname", help="Celery node name")) -> None:
+    """Run a Celery worker on CTX_BROKER_URL (stateless: broker only, no database)."""
+    import os
+
+    if not os.environ.get("CTX_BROKER_URL"):
+        typer.echo("CTX_BROKER_URL is not set; using redis://127.0.0.1:6379/0", err=True)
+    from services.worker.celery_app import app as celery_app
+
+    argv = ["worker", "--loglevel", loglevel, "--pool", "prefork",
+            "-n", name or f"ctx-{os.getpid()}@%h"]
+    if concurrency:
+        argv += ["-c", str(concurrency)]
+    celery_app.worker_main(argv)
+
+
+db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+
+@db_app.command("upgrade")
+def db_upgrade(url: str = typer.Option(None, help="database URL (default CTX_DATABASE_URL)"),
+               revision: str = typer.Option("head", help="target revision")) -> None:
+    """Migrate the database to the latest schema."""
+    from services.api.db import upgrade
+    from services.api.settings import Settings
+
+    target = url or Settings().database_url
+    upgrade(target, revision)
+    typer.echo(f"database at {_redact(target)} is at revision {revision}")
+
+
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+@app.command()
+def run(spec_path: Path = typer.Argument(..., help="study spec (YAML)"),
+        out: Path = typer.Option(None, "--out", help="output directory (default runs/NAME)"),
+        workers: int = typer.Option(None, "--workers", help="local worker processes "
+                                    "(default: CPU count; 0 runs in this process)")) -> None:
+    """Run a study embedded (SQLite under DIR, local process pool) with a progress bar.
+
+    Writes policy.json, policy.png and summary.json into DIR. Ctrl-C leaves the study paused;
+    the same command with the same --out resumes it.
+    """
+    from ctxcore.errors import CtxError
+    from ctxcore.spec import StudySpec
+    from services.embedded import EmbeddedRun, RunConflict
+
+    try:
+        spec = StudySpec.from_yaml(spec_path)
+    except CtxError as exc:
+        _fail(str(exc))
+    out_dir = out or Path("runs") / spec.name
+    try:
+        embedded = EmbeddedRun(spec, out_dir, workers)
+    except RunConflict as exc:
+        _fail(str(exc))
+    code = embedded.run()
+    raise typer.Exit(code)
 
 
 BENCH_DIR = Path(__file__).resolve().parent.parent / "bench"

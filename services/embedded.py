@@ -1,0 +1,154 @@
+"""``ctx run``: one study embedded in this process, on the service's own orchestrator and store.
+
+The database is a SQLite file ``DIR/ctx.db``; batches run in a local process pool. Ctrl-C pauses
+the study (batches already stored are kept) and the same command resumes it. At the end the
+directory holds ``policy.json`` (the artifact), ``policy.png`` and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from concurrent import futures
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from ctxcore.executors import Executor, ProcessPoolExecutor
+from ctxcore.plots import policy_png
+from ctxcore.policy import Policy
+from ctxcore.spec import StudySpec
+from services.api.main import Engine, start_engine
+from services.api.models import ACTIVE_STATUSES
+from services.api.settings import Settings
+
+
+class RunConflict(Exception):
+    """The output directory holds another study, or one that cannot resume."""
+
+
+def _warm_pool(executor: Executor) -> None:
+    """Start every pool process now, with SIGINT ignored, so Ctrl-C reaches only this process
+    (a pool child killed by the terminal's SIGINT would break the pool)."""
+    if not isinstance(executor, ProcessPoolExecutor):
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        futs = [executor.submit(_noop, [], [], []) for _ in range(executor.parallelism)]
+        futures.wait(futs)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _noop(z: Any, theta: Any, seed: int) -> float:  # never called: the warm-up batches are empty
+    return 0.0
+
+
+class EmbeddedRun:
+    """Create or resume the study of ``spec`` in ``out_dir`` and drive it in the foreground."""
+
+    def __init__(self, spec: StudySpec, out_dir: Path, workers: int | None = None) -> None:
+        self.spec = spec
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        n = (os.cpu_count() or 1) if workers is None else workers
+        self.settings = Settings(database_url=f"sqlite:///{(self.out / 'ctx.db').resolve()}",
+                                 broker_url=None, workers=n, lease_ttl=10.0,
+                                 resume_on_start=False)
+        self.console = Console(stderr=True)
+        self.engine: Engine = start_engine(self.settings, resume=False, scan_orphans=False)
+        try:
+            self.study_id = self._find_or_create()
+        except BaseException:
+            self.engine.close()
+            raise
+
+    def _find_or_create(self) -> str:
+        store, service = self.engine.store, self.engine.service
+        rows, _ = store.list_studies(limit=10, offset=0)
+        wanted = self.spec.model_dump(mode="json")
+        for row in rows:
+            if row.spec != wanted:
+                raise RunConflict(f"{self.out} holds study {row.name!r} with another spec; "
+                                  "use another --out")
+            if row.status in ("failed", "cancelled"):
+                raise RunConflict(f"study in {self.out} is {row.status}"
+                                  f"{': ' + row.error if row.error else ''}; use another --out")
+            if row.status == "paused":
+                store.transition(row.id, ("paused",), "queued")
+            if row.status != "completed":
+                self.console.print(f"resuming study {row.id} ({row.evaluations_done} "
+                                   "evaluations stored)")
+                _warm_pool(self.engine.orchestrator.executor)
+                self.engine.orchestrator.drive(row.id)
+            return row.id
+        _warm_pool(self.engine.orchestrator.executor)
+        return service.create(self.spec).id
+
+    def run(self) -> int:
+        """Show progress until the study ends; write the outputs. Returns the exit code."""
+        try:
+            status = self._follow()
+        except KeyboardInterrupt:
+            self.engine.store.transition(self.study_id, ACTIVE_STATUSES, "paused")
+            self.engine.orchestrator.interrupt(self.study_id, "interrupted")
+            self.engine.close()
+            self.console.print(f"[yellow]interrupted[/]: the study is paused in {self.out}; run "
+                               "the same command again to resume it")
+            return 130
+        try:
+            if status != "completed":
+                error = self.engine.service.get(self.study_id).error
+                self.console.print(f"[red]study {status}[/]: {error}")
+                self._write_outputs()
+                return 1
+            self._write_outputs()
+            self.console.print(f"[green]done[/]: wrote policy.json, policy.png and summary.json "
+                               f"to {self.out}")
+            return 0
+        finally:
+            self.engine.close()
+
+    def _follow(self) -> str:
+        service = self.engine.service
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+        with Progress(*columns, console=self.console) as bar:
+            task = bar.add_task(self.spec.name, total=self.spec.total_evaluations, info="")
+            while True:
+                st = service.get(self.study_id)
+                p = st.progress
+                best = "–" if st.best_value is None else f"{st.best_value:.4g}"
+                bar.update(task, completed=p.evaluations,
+                           description=f"outer {p.outer}/{p.outer_total} inner "
+                                       f"{p.inner}/{p.inner_total}",
+                           info=f"runs {p.simulations}/{p.simulations_total} best {best}")
+                if st.status not in ACTIVE_STATUSES:
+                    return st.status
+                time.sleep(0.25)
+
+    def _write_outputs(self) -> None:
+        store, service = self.engine.store, self.engine.service
+        st = service.get(self.study_id)
+        row = store.policy(self.study_id)
+        if row is not None:
+            (self.out / "policy.json").write_text(json.dumps(row.artifact))
+            policy_png(Policy(row.artifact), self.out / "policy.png")
+        evals = service.evaluations(self.study_id, limit=1000, offset=0)
+        done = [e for e in evals.data if e.value is not None]
+        best = max(done, key=lambda e: self.spec.sign * e.value) if done else None  # type: ignore[operator]
+        summary = {
+            "study_id": self.study_id, "name": self.spec.name, "status": st.status,
+            "error": st.error, "progress": st.progress.model_dump(),
+            "policy_version": st.policy_version,
+            "best": best.model_dump(mode="json") if best else None,
+            "solutions": service.solutions(self.study_id).model_dump(mode="json")["data"],
+            "seconds": (st.finished_at - st.started_at).total_seconds()
+            if st.finished_at and st.started_at else None,
+            "spec": self.spec.model_dump(mode="json"),
+        }
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

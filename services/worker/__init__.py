@@ -1,0 +1,1 @@
+"""Stateless Celery workers: they talk to the broker only (no database)."""

@@ -1,0 +1,32 @@
+"""Thin tasks: deserialize, call ctxcore, return a small JSON result."""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+from celery import Task
+
+from ctxcore.errors import ObjectiveError
+from ctxcore.executors import run_batch
+from ctxcore.objectives.registry import ObjectiveHandle
+from services.worker.celery_app import app
+
+
+@app.task(name="ctx.evaluate_batch", bind=True)
+def evaluate_batch(self: Task, objective: str, params: dict[str, Any], z: list[float],
+                   theta: list[float], seeds: list[int]) -> dict[str, Any]:
+    """Run one batch of seeds of ``J(z, θ)``.
+
+    Returns ``{"runs": [{"value": ..., ...}, ...] (seed order), "worker", "seconds"}``, or
+    ``{"error": message, "worker", "seconds"}`` when the objective failed (a user error, not
+    retried). Idempotent: the orchestrator keys results by (evaluation, batch index).
+    """
+    t0 = time.perf_counter()
+    worker = f"{self.request.hostname or 'celery'}/{os.getpid()}"
+    try:
+        runs = run_batch(ObjectiveHandle(objective, params), z, theta, seeds)
+    except ObjectiveError as exc:
+        return {"error": str(exc), "worker": worker, "seconds": time.perf_counter() - t0}
+    return {"runs": runs, "worker": worker, "seconds": time.perf_counter() - t0}
