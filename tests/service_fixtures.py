@@ -1,0 +1,149 @@
+"""Fixtures of the service tests: real PostgreSQL, Redis and Celery worker processes.
+
+Under ``CI=true`` a missing service FAILS the test that needs it; elsewhere it is skipped.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+PG_HOST, PG_PORT = "127.0.0.1", 5432
+REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
+REDIS_DB = 13  # dedicated to these tests; flushed by the fixture
+BROKER_URL = f"redis://{REDIS_HOST}:{REDIS_PORT}/{REDIS_DB}"
+ROOT = Path(__file__).resolve().parent.parent
+CTX = str(Path(sys.executable).with_name("ctx"))
+
+TINY_SPEC = {
+    "name": "tiny",
+    "objective": {"name": "synthetic.quadratic1d", "simulations": 3, "batch_size": 2},
+    "contexts": [{"name": "t", "low": 0.0, "high": 2.0}],
+    "variables": [{"name": "z", "low": -1.0, "high": 2.0}],
+    "outer": {"iterations": 2, "initial": 1},
+    "inner": {"iterations": 2, "initial": 2},
+    "seed": 3,
+}
+
+
+def require_service(name: str, host: str, port: int) -> None:
+    """Fail (under CI) or skip when ``host:port`` does not accept connections."""
+    try:
+        with socket.create_connection((host, port), timeout=2):
+            return
+    except OSError as exc:
+        msg = f"{name} is not reachable at {host}:{port}: {exc}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """A scratch PostgreSQL database, dropped afterwards."""
+    require_service("PostgreSQL", PG_HOST, PG_PORT)
+    import psycopg
+
+    name = f"ctx_test_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(f"host={PG_HOST} port={PG_PORT} user=postgres dbname=test",
+                         autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    yield f"postgresql+psycopg://postgres@{PG_HOST}:{PG_PORT}/{name}"
+    with psycopg.connect(f"host={PG_HOST} port={PG_PORT} user=postgres dbname=test",
+                         autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """Every store backend: a SQLite file and a scratch PostgreSQL database."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'ctx.db'}"
+    return request.getfixturevalue("pg_url")
+
+
+@pytest.fixture(scope="module")
+def redis_broker() -> str:
+    """The test Redis database, flushed."""
+    require_service("Redis", REDIS_HOST, REDIS_PORT)
+    import redis
+
+    redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=REDIS_DB).flushdb()
+    return BROKER_URL
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+
+
+def start_process(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    """Start a subprocess in its own process group (killed as a group in teardown)."""
+    fh = log.open("wb")
+    return subprocess.Popen(args, cwd=ROOT, env={**os.environ, **env}, stdout=fh,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def celery_worker(redis_broker: str, tmp_path_factory: pytest.TempPathFactory
+                  ) -> Iterator[subprocess.Popen[bytes]]:
+    """A real ``ctx worker -c 2`` process on the test broker, ready to take tasks."""
+    log = tmp_path_factory.mktemp("worker") / "worker.log"
+    proc = start_process([CTX, "worker", "-c", "2", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"],
+                         {"CTX_BROKER_URL": redis_broker}, log)
+    try:
+        deadline = time.monotonic() + 60
+        while b"ready." not in log.read_bytes():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"worker did not start:\n{log.read_text()[-3000:]}")
+            time.sleep(0.3)
+        yield proc
+    finally:
+        _stop(proc)
+
+
+@pytest.fixture
+def process_group() -> Iterator[list[subprocess.Popen[bytes]]]:
+    """Processes a test starts; every one is killed in teardown."""
+    procs: list[subprocess.Popen[bytes]] = []
+    yield procs
+    for p in procs:
+        _stop(p)
+
+
+def wait_status(client, study_id: str, statuses: tuple[str, ...] = ("completed", "failed",
+                                                                    "cancelled"),
+                timeout: float = 120.0) -> dict:
+    """Poll ``GET /studies/{id}`` until its status is one of ``statuses``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        body = client.get(f"/studies/{study_id}").json()
+        if body["status"] in statuses:
+            return body
+        if time.monotonic() > deadline:
+            raise AssertionError(f"study still {body['status']} after {timeout}s: {body}")
+        time.sleep(0.2)
+
+
+assert shutil.which(CTX) or Path(CTX).exists(), f"the ctx script is not installed at {CTX}"
