@@ -1,0 +1,151 @@
+"""Store guarantees on both backends, ``ctx run`` and ``ctx db upgrade``, Alembic up and down."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+
+import pytest
+import yaml
+from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url  # noqa: F401
+from sqlalchemy import create_engine, inspect
+
+from services.api.db import Database, downgrade, upgrade
+from services.api.store import Store
+
+TABLES = {"studies", "evaluations", "batches", "runs", "solutions", "policies"}
+
+
+@pytest.fixture
+def store(db_url: str):  # noqa: F811
+    upgrade(db_url)
+    db = Database(db_url)
+    yield Store(db)
+    db.dispose()
+
+
+def test_lease_is_exclusive_until_expiry(store: Store) -> None:
+    sid = store.create_study("s", TINY_SPEC).id
+    assert store.acquire_lease(sid, "a", ttl=0.5)
+    assert store.get_study(sid).status == "running"
+    assert not store.acquire_lease(sid, "b", ttl=0.5)
+    assert store.acquire_lease(sid, "a", ttl=0.5)  # the holder keeps it
+    assert store.renew_leases([sid], "b", ttl=5) == set()
+    assert store.renew_leases([sid], "a", ttl=0.5) == {sid}
+    time.sleep(0.7)
+    assert store.acquire_lease(sid, "b", ttl=5)  # expired: taken over
+    assert not store.acquire_lease(sid, "a", ttl=5)
+    assert store.acquire_lease(sid, "c", ttl=5, dead_owner="b")  # a dead holder
+    assert not store.release_lease(sid, "b") and store.release_lease(sid, "c")
+
+
+def test_transitions_are_compare_and_set(store: Store) -> None:
+    sid = store.create_study("s", TINY_SPEC).id
+    assert store.transition(sid, ("queued", "running"), "paused")
+    assert not store.transition(sid, ("queued", "running"), "paused")
+    assert not store.acquire_lease(sid, "a", ttl=5)  # paused studies are not driven
+    assert store.transition(sid, ("paused",), "cancelled")
+    assert store.get_study(sid).finished_at is not None
+
+
+def test_batch_result_is_stored_once(store: Store) -> None:
+    sid = store.create_study("s", TINY_SPEC).id
+    ev, batches = store.open_evaluation(sid, 0, 0, 0, "sobol", [0.1], [0.2], [7, 8, 9],
+                                        [[7, 8], [9]])
+    assert sorted(batches) == [0, 1]
+    runs = [{"value": 1.0, "extra": 2.0}, {"value": 3.0}]
+    assert store.store_batch_result(sid, ev, 0, runs, "w1", 0.1, 0)
+    assert not store.store_batch_result(sid, ev, 0, [{"value": 5.0}, {"value": 6.0}], "w2",
+                                        0.1, 0)
+    assert [r.value for r in store.runs(ev)] == [1.0, 3.0]
+    assert [r.seed for r in store.runs(ev)] == [7, 8]
+    assert store.get_study(sid).simulations_done == 2
+    # reopening the same request finds the stored batch (a restarted orchestrator)
+    ev2, again = store.open_evaluation(sid, 0, 0, 0, "sobol", [0.1], [0.2], [7, 8, 9],
+                                       [[7, 8], [9]])
+    assert ev2 == ev and again[0].status == "done" and again[0].results == runs
+    assert again[1].status == "pending"
+
+
+@pytest.mark.timeout(120)
+def test_alembic_upgrade_and_downgrade_on_postgresql(pg_url: str) -> None:  # noqa: F811
+    upgrade(pg_url)
+    engine = create_engine(pg_url)
+    try:
+        assert TABLES <= set(inspect(engine).get_table_names())
+        downgrade(pg_url, "base")
+        assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
+    finally:
+        engine.dispose()
+    out = subprocess.run([CTX, "db", "upgrade", "--url", pg_url], capture_output=True,
+                         text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    engine = create_engine(pg_url)
+    try:
+        assert TABLES <= set(inspect(engine).get_table_names())
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.timeout(240)
+def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
+    spec_path = tmp_path / "tiny.yaml"
+    spec_path.write_text(yaml.safe_dump({**TINY_SPEC, "outer": {"iterations": 3,
+                                                                 "initial": 1}}))
+    out = tmp_path / "out"
+    # interrupt with Ctrl-C once it has stored something, then resume with the same command
+    proc = subprocess.Popen([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        db = out / "ctx.db"
+        deadline = time.monotonic() + 120
+        while not _evaluations_done(db) and proc.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        output = proc.communicate(timeout=60)[0].decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode == 130:
+        assert "resume" in output and "Traceback" not in output
+    else:  # it finished before the signal landed
+        assert proc.returncode == 0, output
+    done = subprocess.run([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr
+    for name in ("policy.json", "policy.png", "summary.json"):
+        assert (out / name).stat().st_size > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["policy_version"] == 3
+    assert summary["progress"]["evaluations"] == 2 + 3 * 2
+    assert (out / "policy.png").read_bytes().startswith(b"\x89PNG")
+
+
+def _evaluations_done(db) -> int:
+    import sqlite3
+
+    if not db.exists():
+        return 0
+    try:
+        with sqlite3.connect(db) as conn:
+            return conn.execute("select count(*) from evaluations where status='done'"
+                                ).fetchone()[0]
+    except sqlite3.OperationalError:
+        return 0
+
+
+def test_ctx_run_user_errors_exit_2(tmp_path) -> None:
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("name: [unclosed\n")
+    r = subprocess.run([CTX, "run", str(bad_yaml)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=60)
+    assert r.returncode == 2 and "not valid YAML" in r.stderr and "Traceback" not in r.stderr
+    invalid = tmp_path / "invalid.yaml"
+    invalid.write_text(yaml.safe_dump({**TINY_SPEC, "inner": {"iterations": 0}}))
+    r = subprocess.run([CTX, "run", str(invalid), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "inner.iterations" in r.stderr
+    assert "Traceback" not in r.stderr
