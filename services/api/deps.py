@@ -25,11 +25,11 @@ class AppContext:
     metrics: ServiceMetrics
 
 
-def get_context(request: Request) -> AppContext:
+async def get_context(request: Request) -> AppContext:
     return request.app.state.ctx
 
 
-def get_service(request: Request) -> StudyService:
+async def get_service(request: Request) -> StudyService:
     return request.app.state.ctx.service
 
 
@@ -47,13 +47,13 @@ def _check_token(expected: SecretStr | None, authorization: str | None) -> None:
                             headers={"WWW-Authenticate": "Bearer"})
 
 
-def require_api_token(ctx: ContextDep,
+async def require_api_token(ctx: ContextDep,
                       authorization: Annotated[str | None, Header()] = None) -> None:
     """Write endpoints need ``Authorization: Bearer $CTX_API_TOKEN`` when it is set."""
     _check_token(ctx.settings.api_token, authorization)
 
 
-def require_policy_token(ctx: ContextDep,
+async def require_policy_token(ctx: ContextDep,
                          authorization: Annotated[str | None, Header()] = None) -> None:
     """``/policy`` needs ``Authorization: Bearer $CTX_POLICY_TOKEN`` when it is set."""
     _check_token(ctx.settings.policy_token, authorization)
