@@ -115,8 +115,11 @@ class StudyRunner(threading.Thread):
             except Exception as exc:  # noqa: BLE001 - any failure ends the study, with its reason
                 msg = str(exc) if isinstance(exc, CtxError | StudyFailed) else \
                     f"{type(exc).__name__}: {exc}"
-                log.exception("study %s failed", self.study_id)
-                self.store.transition(self.study_id, ACTIVE_STATUSES, "failed", error=msg)
+                if self.stop_event.is_set():  # e.g. the executor closed under a shutdown
+                    log.warning("study %s stopped (%s): %s", self.study_id, self.stop_reason, msg)
+                else:
+                    log.exception("study %s failed", self.study_id)
+                    self.store.transition(self.study_id, ACTIVE_STATUSES, "failed", error=msg)
             finally:
                 self.store.release_lease(self.study_id, owner)
         finally:
