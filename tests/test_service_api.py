@@ -182,3 +182,26 @@ def test_tokens_guard_writes_and_policy(tmp_path) -> None:
                      headers={"Authorization": "Bearer p-secret"}).status_code in (200, 409)
         assert c.post(f"/studies/{sid}/cancel",
                       headers={"Authorization": "Bearer w-secret"}).status_code == 200
+
+
+@pytest.mark.timeout(180)
+def test_restart_resumes_running_study_deterministically(tmp_path) -> None:
+    import ctxcore
+
+    url = f"sqlite:///{tmp_path / 'restart.db'}"
+    settings = Settings(database_url=url, workers=0, lease_ttl=5.0)
+    with TestClient(create_app(settings)) as c:
+        sid = c.post("/studies", json=TINY_SPEC).json()["id"]
+        deadline = time.monotonic() + 60
+        while c.get(f"/studies/{sid}").json()["progress"]["evaluations"] < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    # the app stopped mid-study: still "running", lease released, resumed by the next app
+    with TestClient(create_app(settings)) as c:
+        before = c.get(f"/studies/{sid}").json()
+        assert before["status"] in ("running", "completed")
+        body = wait_status(c, sid)
+        assert body["status"] == "completed"
+        evs = c.get(f"/studies/{sid}/evaluations").json()["data"]
+    reference = ctxcore.run_study(StudySpec.model_validate(TINY_SPEC))
+    assert [e["value"] for e in evs] == [e.value for e in reference.evaluations]
