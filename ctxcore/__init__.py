@@ -41,7 +41,31 @@ _EXPORTS = {
     "StudyStateError": "ctxcore.errors",
 }
 
-__all__ = sorted([*_EXPORTS, "objectives"])
+__all__ = [
+    "Box",
+    "CtxError",
+    "Dim",
+    "Evaluation",
+    "Executor",
+    "InProcessExecutor",
+    "ObjectiveError",
+    "Observation",
+    "Policy",
+    "Prediction",
+    "ProcessPoolExecutor",
+    "Request",
+    "Solution",
+    "SolutionModel",
+    "SpecError",
+    "StudyDriver",
+    "StudyResult",
+    "StudySpec",
+    "StudyStateError",
+    "Surrogate",
+    "objectives",
+    "policy_error",
+    "run_study",
+]
 
 
 def __getattr__(name: str) -> Any:

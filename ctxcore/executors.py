@@ -91,7 +91,7 @@ class Executor(ABC):
             results[i] = res
         return [r for batch in results for r in batch]  # type: ignore[union-attr]
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, a no-op for executors without workers
         """Release workers."""
 
     def __enter__(self) -> Executor:

@@ -3,7 +3,8 @@
 ``Policy.predict(θ)`` returns the adapted parameters ``μ_s(θ)`` with their covariance ``Σ_s(θ)``
 (paper eq. 3) from a JSON artifact holding the training inputs, the precomputed weights
 ``W = (K⊗B + I⊗D)⁻¹ (Y − m)`` arranged per output (``D`` the diagonal of per-output noise
-variances; eq. 3 is the case ``D = σ²I``), the inverse of the Cholesky factor of that matrix, the kernel hyperparameters and the normalizations. A controller can load it and
+variances; eq. 3 is the case ``D = σ²I``), the inverse of the Cholesky factor of that matrix,
+the kernel hyperparameters and the normalizations. A controller can load it and
 predict locally, with no torch and no network in its loop.
 """
 

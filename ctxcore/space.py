@@ -67,7 +67,9 @@ class Box:
     ) -> Box:
         """A box from ``[(low, high), ...]``; names default to ``x1, x2, ...``."""
         bounds = list(bounds)
-        names = list(names) if names is not None else [f"{prefix}{i + 1}" for i in range(len(bounds))]
+        if names is None:
+            names = [f"{prefix}{i + 1}" for i in range(len(bounds))]
+        names = list(names)
         if len(names) != len(bounds):
             raise SpecError(f"{len(names)} names for {len(bounds)} bounds")
         try:
@@ -111,7 +113,8 @@ class Box:
         """Validate a single point's length and finiteness; returns it as a float array."""
         arr = np.asarray(x, dtype=float).reshape(-1)
         if arr.size != self.dim:
-            raise SpecError(f"{what} has {arr.size} values, expected {self.dim} ({', '.join(self.names)})")
+            raise SpecError(
+                f"{what} has {arr.size} values, expected {self.dim} ({', '.join(self.names)})")
         if not np.all(np.isfinite(arr)):
             raise SpecError(f"{what} has non-finite values: {arr.tolist()}")
         return arr

@@ -157,7 +157,8 @@ class StudySpec(_Model):
         except yaml.YAMLError as exc:
             raise SpecError(f"{path} is not valid YAML: {exc}") from None
         if not isinstance(data, dict):
-            raise SpecError(f"{path}: a spec is a mapping with name, objective, contexts, variables")
+            raise SpecError(
+                f"{path}: a spec is a mapping with name, objective, contexts and variables")
         try:
             return cls.parse(data)
         except SpecError as exc:

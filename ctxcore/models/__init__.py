@@ -1,1 +1,1 @@
-"""GP models on BoTorch/GPyTorch: the surrogate ``GP_o(z, θ)`` and the solution model ``GP_s(θ)``."""
+"""GP models on BoTorch/GPyTorch: the surrogate ``GP_o(z, θ)``, the solution model ``GP_s(θ)``."""

@@ -9,7 +9,6 @@ from contextlib import contextmanager
 from typing import Any
 
 import gpytorch
-
 import torch
 from botorch.exceptions.warnings import OptimizationWarning
 from botorch.fit import fit_gpytorch_mll

@@ -3,7 +3,8 @@
 One output: a ``SingleTaskGP``. Several outputs: BoTorch's ``KroneckerMultiTaskGP``, the ICM
 kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)`` of full rank, learned, and a
 learned noise variance per output (eq. 3 has one shared ``σ_n²``; outputs of different
-precision are common, e.g. one controller weight pinned down and another barely identifiable). The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
+precision are common, e.g. one controller weight pinned down and another barely identifiable).
+The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
 (an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with Adam).
 
 Inputs are the contexts normalized to the unit cube; outputs are ``z*`` normalized to the unit
@@ -216,7 +217,7 @@ class SolutionModel:
 
     # -- export ----------------------------------------------------------------------------
     def export(self) -> dict[str, Any]:
-        """Everything the numpy :class:`~ctxcore.policy.Policy` needs (see ``policy_from_model``)."""
+        """The artifact of the numpy :class:`~ctxcore.policy.Policy` (version 0, no study id)."""
         from ctxcore.policy import export_solution_model
 
         return export_solution_model(self)

@@ -200,7 +200,10 @@ class Surrogate:
         return self.variables.from_unit(self.X[best][: self.dz])
 
     def predict(self, z: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Posterior mean and variance of the (warped) ``sign·J`` at rows of ``z`` (n, d_z), ``θ`` (n, d_θ)."""
+        """Posterior mean and variance of the (warped) ``sign·J``.
+
+        ``z`` is ``(n, d_z)``, ``θ`` is ``(n, d_θ)`` or ``(d_θ,)``; both are ``(n,)`` arrays.
+        """
         z = np.atleast_2d(z)
         theta = np.broadcast_to(np.atleast_2d(theta), (len(z), self.contexts.dim))
         X = np.hstack([self.variables.to_unit(z), self.contexts.to_unit(theta)])
@@ -213,7 +216,8 @@ class Surrogate:
         """Data and hyperparameters: enough to rebuild the model (adaptive #2 at query time)."""
         return {
             "kernel": self.kernel, "max_points": self.max_points,
-            "replacement": self.replacement, "warp": self.warp, "variables": self.variables.to_list(),
+            "replacement": self.replacement, "warp": self.warp,
+            "variables": self.variables.to_list(),
             "contexts": self.contexts.to_list(), "X": [r.tolist() for r in self.X],
             "y": list(self.y), "outer": list(self.outer), "params": self.params,
         }
