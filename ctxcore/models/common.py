@@ -93,4 +93,15 @@ def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
             loss = -mll(model(train_x), train_y).sum()
             loss.backward()
             opt.step()
+            _project_onto_constraints(model)
     model.eval()
+
+
+def _project_onto_constraints(model: torch.nn.Module) -> None:
+    """Clamp parameters whose constraint has no transform (BoTorch bounds them in L-BFGS-B;
+    Adam needs the projection, or a noise could step below zero)."""
+    with torch.no_grad():
+        for _, param, constraint in model.named_parameters_and_constraints():
+            if constraint is not None and not constraint.enforced:
+                param.clamp_(min=float(constraint.lower_bound.min()),
+                             max=float(constraint.upper_bound.max()))
