@@ -13,6 +13,7 @@ import traceback
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 import numpy as np
@@ -123,14 +124,46 @@ class ProcessPoolExecutor(Executor):
 
     def __init__(self, workers: int | None = None) -> None:
         self.parallelism = max(1, workers or os.cpu_count() or 1)
-        self._pool = futures.ProcessPoolExecutor(
-            max_workers=self.parallelism, mp_context=mp.get_context("spawn"),
-        )
+        self._pool = self._new_pool()
+
+    def _new_pool(self) -> futures.ProcessPoolExecutor:
+        return futures.ProcessPoolExecutor(max_workers=self.parallelism,
+                                           mp_context=mp.get_context("spawn"))
 
     def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
                seeds: Sequence[int]) -> futures.Future[list[RunResult]]:
-        return self._pool.submit(run_batch, objective, list(map(float, z)),
-                                 list(map(float, theta)), list(map(int, seeds)))
+        args = (objective, list(map(float, z)), list(map(float, theta)), list(map(int, seeds)))
+        try:
+            return self._pool.submit(run_batch, *args)
+        except BrokenProcessPool:
+            # A worker died (killed, out of memory): start a fresh pool; the batch is retried.
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            return self._pool.submit(run_batch, *args)
+
+    def evaluate_batches(
+        self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
+        batches: Sequence[Sequence[int]], attempts: int = 3,
+    ) -> Iterator[tuple[int, list[RunResult]]]:
+        """As :meth:`Executor.evaluate_batches`; a batch lost with a dead worker is resubmitted
+        (up to ``attempts`` times) on a fresh pool."""
+        pending = {self.submit(objective, z, theta, b): (i, 1) for i, b in enumerate(batches)}
+        try:
+            while pending:
+                done, _ = futures.wait(pending, return_when=futures.FIRST_COMPLETED)
+                for fut in done:
+                    i, attempt = pending.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        if attempt >= attempts:
+                            raise
+                        pending[self.submit(objective, z, theta, batches[i])] = (i, attempt + 1)
+                        continue
+                    yield i, result
+        finally:
+            for fut in pending:
+                fut.cancel()
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -4,7 +4,7 @@ name: cav-quickstart
 objective:
   name: cav_intersection
   params: {}
-  simulations: 4
+  simulations: 8
   batch_size: 2
   seeds: common
 sense: minimize
@@ -14,8 +14,9 @@ contexts:
 variables:
   - {name: log10_w11, low: -2, high: 2}
   - {name: log10_w12, low: -2, high: 2}
-outer: {iterations: 4, initial: 2, sampling: logdet}
-inner: {iterations: 4, initial: 3, acquisition: ucb, beta: 100.0, returns: posterior_mean}
-surrogate: {kernel: matern32, max_points: 600, replacement: fifo}
+outer: {iterations: 6, initial: 3, sampling: logdet}
+inner: {iterations: 5, initial: 5, acquisition: ucb, beta: 100.0, returns: posterior_mean}
+# bilog: J holds a collision penalty of 1e4 beside travel times of ~10 s (see README)
+surrogate: {kernel: matern32, max_points: 600, replacement: fifo, warp: bilog}
 solution_model: {kernel: matern32}
 seed: 0

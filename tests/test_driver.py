@@ -208,3 +208,32 @@ def test_split_batches_and_aggregate_in_seed_order():
     assert split_batches([1, 2, 3, 4, 5], 2) == [[1, 2], [3, 4], [5]]
     runs = [{"value": v} for v in (0.1, 0.2, 0.3)]
     assert aggregate(runs) == pytest.approx(0.2)
+
+
+def _killing_objective(z, theta, seed):
+    """Kills its own worker process the first time it runs in that process."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    flag = Path(tempfile.gettempdir()) / f"ctx-test-killed-{os.getppid()}"
+    if not flag.exists():
+        flag.write_text("1")
+        os._exit(1)
+    return float(z[0] ** 2)
+
+
+def test_process_pool_survives_a_dead_worker():
+    import os
+    import tempfile
+    from pathlib import Path
+
+    flag = Path(tempfile.gettempdir()) / f"ctx-test-killed-{os.getpid()}"
+    flag.unlink(missing_ok=True)
+    try:
+        with ProcessPoolExecutor(1) as pool:
+            runs = pool.evaluate(_killing_objective, [0.5], [1.0], [1, 2, 3], batch_size=1)
+            assert [r["value"] for r in runs] == [0.25, 0.25, 0.25]
+            assert flag.exists()  # a worker really died
+    finally:
+        flag.unlink(missing_ok=True)

@@ -105,3 +105,13 @@ def test_yaml_errors_name_the_file(tmp_path):
         StudySpec.from_yaml(bad)
     with pytest.raises(SpecError, match="cannot read"):
         StudySpec.from_yaml(tmp_path / "missing.yaml")
+
+
+def test_every_example_spec_is_valid():
+    from pathlib import Path
+
+    examples = sorted((Path(__file__).parent.parent / "examples").glob("*.yaml"))
+    assert len(examples) >= 3
+    for path in examples:
+        spec = StudySpec.from_yaml(path)
+        assert spec.total_evaluations >= 1
