@@ -17,6 +17,7 @@ from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
 from ctxcore.executors import Executor, ProcessPoolExecutor
 from ctxcore.plots import policy_png
@@ -107,6 +108,7 @@ class EmbeddedRun:
                 self._write_outputs()
                 return 1
             self._write_outputs()
+            self._print_policy()
             self.console.print(f"[green]done[/]: wrote policy.json, policy.png and summary.json "
                                f"to {self.out}")
             return 0
@@ -130,6 +132,28 @@ class EmbeddedRun:
                 if st.status not in ACTIVE_STATUSES:
                     return st.status
                 time.sleep(0.25)
+
+    def _print_policy(self) -> None:
+        """The learned policy at each sampled context beside the inner loop's solution there."""
+        row = self.engine.store.policy(self.study_id)
+        if row is None:
+            return
+        policy = Policy(row.artifact)
+        thetas, z_star = policy.solutions
+        pred = policy.predict(thetas)
+        table = Table(title=f"policy v{policy.version}: μ_s(θ) ± σ at the sampled contexts, "
+                            "beside the inner loop's z*")
+        for name in policy.contexts.names:
+            table.add_column(name, justify="right")
+        for name in policy.variables.names:
+            table.add_column(f"{name} policy", justify="right")
+            table.add_column(f"{name} z*", justify="right")
+        for theta, zs, mean, std in zip(thetas, z_star, pred.mean, pred.std, strict=True):
+            cells = [f"{t:.3g}" for t in theta]
+            for m, sd, z in zip(mean, std, zs, strict=True):
+                cells += [f"{m:.3f} ± {sd:.3f}", f"{z:.3f}"]
+            table.add_row(*cells)
+        self.console.print(table)
 
     def _write_outputs(self) -> None:
         store, service = self.engine.store, self.engine.service
