@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import secrets
+import hmac
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -38,12 +38,14 @@ ServiceDep = Annotated[StudyService, Depends(get_service)]
 
 
 def _check_token(expected: SecretStr | None, authorization: str | None) -> None:
+    """Accept ``Authorization: Bearer <expected>`` (constant-time comparison); else 401 with
+    the detail ``unauthorized`` and nothing more. ``expected`` unset: no check."""
     if expected is None:
         return
-    scheme, _, token = (authorization or "").partition(" ")
-    if scheme.lower() != "bearer" or not secrets.compare_digest(
-            token.encode(), expected.get_secret_value().encode()):
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token",
+    scheme, _, token = (authorization or "").strip().partition(" ")
+    ok = hmac.compare_digest(token.strip().encode(), expected.get_secret_value().encode())
+    if scheme.lower() != "bearer" or not ok:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unauthorized",
                             headers={"WWW-Authenticate": "Bearer"})
 
 

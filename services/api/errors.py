@@ -29,3 +29,14 @@ class Invalid(ServiceError):
     """A parameter is malformed (e.g. a context of the wrong length)."""
 
     status_code = 422
+
+
+class FieldInvalid(Invalid):
+    """A request field is refused after validation (e.g. an objective outside the allowlist);
+    answered like a validation error: ``{"detail": "field: message", "errors": [...]}``."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+

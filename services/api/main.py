@@ -14,8 +14,9 @@ from fastapi.responses import JSONResponse
 
 from services.api.db import Database, upgrade
 from services.api.deps import AppContext
-from services.api.errors import ServiceError
+from services.api.errors import FieldInvalid, Invalid, ServiceError
 from services.api.executors import build_executor
+from services.api.limits import BodySizeLimit
 from services.api.metrics import ServiceMetrics
 from services.api.orchestrator import Orchestrator
 from services.api.policy_cache import PolicyCache
@@ -85,6 +86,14 @@ async def _validation_error(_request: Request, exc: RequestValidationError) -> J
 
 
 async def _service_error(_request: Request, exc: ServiceError) -> JSONResponse:
+    if isinstance(exc, Invalid):  # shaped like a validation error: the field is named
+        if isinstance(exc, FieldInvalid):
+            field, message = exc.field, exc.message
+        else:
+            field, _, message = exc.detail.partition(": ")
+        errors = [{"field": field, "message": message or exc.detail, "type": "value_error"}]
+        return JSONResponse({"detail": exc.detail, "errors": errors},
+                            status_code=exc.status_code)
     return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
 
 
@@ -106,6 +115,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Contextual BO studies, their evaluations and the learned policy.")
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
     app.add_exception_handler(ServiceError, _service_error)  # type: ignore[arg-type]
+    app.add_middleware(BodySizeLimit,  # type: ignore[arg-type]
+                       max_bytes=(settings or Settings()).max_body_bytes)
     for module in (studies, policy, plots, health):
         app.include_router(module.router)
     return app

@@ -138,3 +138,40 @@ class Health(BaseModel):
     status: str
     database: str
     broker: str
+
+
+class ErrorPublic(BaseModel):
+    """Every 4xx answer but 422: ``{"detail": message}``."""
+
+    detail: str
+
+
+class FieldError(BaseModel):
+    """One offending field of a 422."""
+
+    field: str
+    message: str
+    type: str
+
+
+class ValidationErrorPublic(BaseModel):
+    """422: ``detail`` joins ``field: message`` for every error in ``errors``."""
+
+    detail: str
+    errors: list[FieldError]
+
+
+#: Documented error answers, shared by the routers (OpenAPI ``responses``).
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorPublic, "description": "unknown study (or policy version)"},
+    413: {"model": ErrorPublic, "description": "request body over CTX_MAX_BODY_BYTES"},
+    422: {"model": ValidationErrorPublic, "description": "a field is invalid; errors name it"},
+}
+WRITE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorPublic, "description": "missing or wrong token (CTX_API_TOKEN)"},
+    409: {"model": ErrorPublic, "description": "the study's state does not allow this"},
+}
+POLICY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorPublic, "description": "missing or wrong token (CTX_POLICY_TOKEN)"},
+    409: {"model": ErrorPublic, "description": "the study has no policy yet"},
+}

@@ -19,6 +19,7 @@ from ctxcore.spec import StudySpec
 from services.api import schemas
 from services.api.errors import Conflict, Invalid, NotFound
 from services.api.executors import broker_status
+from services.api.limits import check_objective_allowed
 from services.api.metrics import ServiceMetrics
 from services.api.models import ACTIVE_STATUSES, EvaluationRow, StudyRow
 from services.api.orchestrator import Orchestrator
@@ -63,8 +64,16 @@ class StudyService:
         self.metrics = metrics
 
     # -- lifecycle -------------------------------------------------------------------------
-    def create(self, spec: StudySpec) -> schemas.StudyCreated:
-        """Store a study and start driving it."""
+    def create(self, spec: StudySpec, allowed_modules: Sequence[str] | None = None
+               ) -> schemas.StudyCreated:
+        """Store a study and start driving it.
+
+        ``allowed_modules``: module prefixes an import-path objective must be under (the REST
+        API passes ``CTX_OBJECTIVE_MODULES``; see :mod:`services.api.limits`); ``None`` allows
+        any (``ctx run``, the user's own code).
+        """
+        if allowed_modules is not None:
+            check_objective_allowed(spec.objective.name, allowed_modules)
         row = self.store.create_study(spec.name, spec.model_dump(mode="json"))
         self.orchestrator.drive(row.id)
         return schemas.StudyCreated(id=row.id, status=row.status)

@@ -30,10 +30,29 @@ class Settings(BaseSettings):
     lease_ttl: float = Field(default=30.0, gt=0.5, le=3600)
     #: Seconds between checks of the database for a newer policy version on the /policy path.
     policy_cache_ttl: float = Field(default=1.0, ge=0.0, le=3600)
-    #: Attempts of one batch before the study fails (a lost worker, a broken pool).
+    #: Attempts of one batch (an objective error, NaN/inf, a timeout, a lost worker) before its
+    #: evaluation is marked failed with the last reason (its point is skipped; the study goes on).
     batch_attempts: int = Field(default=3, ge=1, le=100)
+    #: Seconds one batch may run (unset: no limit). Celery gets it as the task's
+    #: ``soft_time_limit`` (and ``time_limit`` = this + ``batch_timeout_grace``); the
+    #: orchestrator stops waiting on a batch that has run ``batch_timeout + batch_timeout_grace``
+    #: seconds (any executor) and counts a failed attempt "timed out after ...".
+    batch_timeout: float | None = Field(default=None, gt=0, le=7 * 24 * 3600)
+    #: Seconds added to ``batch_timeout`` for the hard limits (the task's ``time_limit``, the wait).
+    batch_timeout_grace: float = Field(default=5.0, ge=0, le=3600)
+    #: Largest request body accepted (bytes); a larger one gets 413.
+    max_body_bytes: int = Field(default=1 << 20, ge=1024, le=1 << 30)
+    #: Comma-separated module prefixes from which ``objective.name = "module:callable"`` is
+    #: allowed through the REST API (an import path runs that module's code on the workers).
+    #: Unset or empty: no import-path objective is accepted over REST; registered names always are.
+    objective_modules: str = ""
     #: Resume studies left running (by this or a dead process) when the app starts.
     resume_on_start: bool = True
+
+    @property
+    def objective_module_prefixes(self) -> tuple[str, ...]:
+        """``objective_modules`` split on commas, blanks dropped."""
+        return tuple(p.strip() for p in self.objective_modules.split(",") if p.strip())
 
     @field_validator("database_url")
     @classmethod
@@ -42,7 +61,8 @@ class Settings(BaseSettings):
             raise ValueError("CTX_DATABASE_URL must be a sqlite:/// or postgresql+psycopg:// URL")
         return v
 
-    @field_validator("broker_url", "result_backend", "api_token", "policy_token", mode="before")
+    @field_validator("broker_url", "result_backend", "api_token", "policy_token",
+                     "batch_timeout", mode="before")
     @classmethod
     def _empty_is_unset(cls, v: object) -> object:
         return None if v == "" else v

@@ -9,19 +9,21 @@ from fastapi import APIRouter, Query
 from services.api import schemas
 from services.api.deps import PolicyAuth, ServiceDep
 
-router = APIRouter(tags=["policy"])
+router = APIRouter(tags=["policy"], responses=schemas.ERROR_RESPONSES)
 
 Version = Annotated[int | None, Query(ge=0, description="pin a policy version")]
 
 
-@router.get("/studies/{study_id}/policy", response_model=dict[str, Any])
+@router.get("/studies/{study_id}/policy", response_model=dict[str, Any],
+            responses={409: schemas.POLICY_RESPONSES[409]})
 def get_policy_artifact(study_id: str, service: ServiceDep, version: Version = None
                         ) -> dict[str, Any]:
     """The policy artifact (JSON for ``ctxcore.Policy.from_json``), latest or ``?version=N``."""
     return service.policy_artifact(study_id, version)
 
 
-@router.get("/policy/{study_id}", response_model=schemas.PolicyAnswer, dependencies=[PolicyAuth])
+@router.get("/policy/{study_id}", response_model=schemas.PolicyAnswer, dependencies=[PolicyAuth],
+             responses=schemas.POLICY_RESPONSES)
 async def get_policy(study_id: str, service: ServiceDep,
                      context: Annotated[str, Query(description="comma-separated values")],
                      version: Version = None) -> schemas.PolicyAnswer:
@@ -30,7 +32,8 @@ async def get_policy(study_id: str, service: ServiceDep,
 
 
 @router.post("/policy/{study_id}", response_model=schemas.PolicyBatchAnswer,
-             dependencies=[PolicyAuth])
+             dependencies=[PolicyAuth],
+             responses=schemas.POLICY_RESPONSES)
 async def post_policy(study_id: str, body: schemas.PolicyBatchRequest, service: ServiceDep,
                       version: Version = None) -> schemas.PolicyBatchAnswer:
     """Adapted parameters for each context of the body."""

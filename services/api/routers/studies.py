@@ -8,19 +8,20 @@ from fastapi import APIRouter, Query, status
 
 from ctxcore.spec import StudySpec
 from services.api import schemas
-from services.api.deps import ServiceDep, WriteAuth
+from services.api.deps import ContextDep, ServiceDep, WriteAuth
 
-router = APIRouter(prefix="/studies", tags=["studies"])
+router = APIRouter(prefix="/studies", tags=["studies"], responses=schemas.ERROR_RESPONSES)
 
 Limit = Annotated[int, Query(ge=1, le=1000)]
 Offset = Annotated[int, Query(ge=0)]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.StudyCreated,
-             dependencies=[WriteAuth])
-def create_study(spec: StudySpec, service: ServiceDep) -> schemas.StudyCreated:
-    """Validate a spec, store it and start it."""
-    return service.create(spec)
+             dependencies=[WriteAuth], responses=schemas.WRITE_RESPONSES)
+def create_study(spec: StudySpec, service: ServiceDep, ctx: ContextDep) -> schemas.StudyCreated:
+    """Validate a spec, store it and start it; an import-path objective must be under a module
+    prefix of ``CTX_OBJECTIVE_MODULES`` (else 422 on ``objective.name``)."""
+    return service.create(spec, allowed_modules=ctx.settings.objective_module_prefixes)
 
 
 @router.get("", response_model=schemas.StudiesPublic)
@@ -36,19 +37,22 @@ def get_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
     return service.get(study_id)
 
 
-@router.post("/{study_id}/pause", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+@router.post("/{study_id}/pause", response_model=schemas.StudyPublic,
+             dependencies=[WriteAuth], responses=schemas.WRITE_RESPONSES)
 def pause_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
     """Pause after the evaluation in flight; 409 unless queued or running."""
     return service.pause(study_id)
 
 
-@router.post("/{study_id}/resume", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+@router.post("/{study_id}/resume", response_model=schemas.StudyPublic,
+             dependencies=[WriteAuth], responses=schemas.WRITE_RESPONSES)
 def resume_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
     """Resume a paused study; 409 unless paused."""
     return service.resume(study_id)
 
 
-@router.post("/{study_id}/cancel", response_model=schemas.StudyPublic, dependencies=[WriteAuth])
+@router.post("/{study_id}/cancel", response_model=schemas.StudyPublic,
+             dependencies=[WriteAuth], responses=schemas.WRITE_RESPONSES)
 def cancel_study(study_id: str, service: ServiceDep) -> schemas.StudyPublic:
     """Cancel at once; 409 when already completed, failed or cancelled."""
     return service.cancel(study_id)
