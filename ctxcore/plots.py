@@ -4,6 +4,7 @@
 a line with a ±2σ band over a 1-D context space, or a heat map over the first two context
 dimensions (the others fixed at their midpoint, or at ``fixed``); the sampled contexts
 ``θ_j`` are marked. Used by the REST service, ``ctx run`` and the evaluation reports.
+``policy_grid(policy)`` gives the same grid as data, for the interactive dashboard.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import io
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -32,6 +34,35 @@ def _context_grid(policy: Policy, resolution: int, fixed: Mapping[str, float] | 
     for i, m in enumerate(mesh):
         pts[:, i] = m.ravel()
     return pts, axes
+
+
+def policy_grid(policy: Policy, *, resolution: int = 41,
+                fixed: Mapping[str, float] | None = None) -> dict[str, Any]:
+    """The policy mean and standard deviation on a grid, as plain lists (JSON-ready).
+
+    Over the first context dimension (1-D) or the first two (the others fixed at their
+    midpoint, or at ``fixed``): ``axes`` holds the grid of each plotted dimension, ``mean``
+    and ``std`` one array per adapted parameter, shaped ``(n,)`` in 1-D and ``(n_y, n_x)``
+    (rows along the second dimension) in 2-D, and ``samples`` the sampled ``(θ_j, z*_j)``.
+    """
+    ctx, var = policy.contexts, policy.variables
+    pts, axes = _context_grid(policy, resolution, fixed)
+    pred = policy.predict(pts)
+    shape = (len(axes[0]),) if len(axes) == 1 else (len(axes[1]), len(axes[0]))
+    thetas, zs = policy.solutions
+    plotted = ctx.names[:len(axes)]
+    return {
+        "policy_version": policy.version,
+        "axes": {name: a.tolist() for name, a in zip(plotted, axes, strict=True)},
+        "fixed": {n: float(pts[0, i]) for i, n in enumerate(ctx.names) if n not in plotted},
+        "contexts": [{"name": n, "low": float(lo), "high": float(hi)}
+                     for n, lo, hi in zip(ctx.names, ctx.low, ctx.high, strict=True)],
+        "variables": [{"name": n, "low": float(lo), "high": float(hi)}
+                      for n, lo, hi in zip(var.names, var.low, var.high, strict=True)],
+        "mean": {n: pred.mean[:, i].reshape(shape).tolist() for i, n in enumerate(var.names)},
+        "std": {n: pred.std[:, i].reshape(shape).tolist() for i, n in enumerate(var.names)},
+        "samples": {"contexts": thetas.tolist(), "variables": zs.tolist()},
+    }
 
 
 def policy_figure(policy: Policy, *, resolution: int = 60,
