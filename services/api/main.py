@@ -20,7 +20,7 @@ from services.api.limits import BodySizeLimit
 from services.api.metrics import ServiceMetrics
 from services.api.orchestrator import Orchestrator
 from services.api.policy_cache import PolicyCache
-from services.api.routers import health, plots, policy, studies
+from services.api.routers import dashboard, health, plots, policy, studies
 from services.api.service import StudyService
 from services.api.settings import Settings
 from services.api.store import Store
@@ -117,6 +117,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(ServiceError, _service_error)  # type: ignore[arg-type]
     app.add_middleware(BodySizeLimit,  # type: ignore[arg-type]
                        max_bytes=(settings or Settings()).max_body_bytes)
-    for module in (studies, policy, plots, health):
+    for module in (studies, policy, plots, health, dashboard):
         app.include_router(module.router)
     return app
