@@ -55,6 +55,9 @@ def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | Non
     executor = build_executor(settings)
     orchestrator = Orchestrator(store, executor, lease_ttl=settings.lease_ttl,
                                 batch_attempts=settings.batch_attempts,
+                                batch_timeout=(None if settings.batch_timeout is None else
+                                               settings.batch_timeout
+                                               + 2 * settings.batch_timeout_grace),
                                 scan_orphans=scan_orphans)
     cache = PolicyCache(store, ttl=settings.policy_cache_ttl)
     metrics = ServiceMetrics(store)

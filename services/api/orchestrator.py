@@ -26,6 +26,7 @@ import time
 import uuid
 from collections.abc import Callable
 from concurrent import futures
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from ctxcore.executors import Executor, aggregate, split_batches
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
 from ctxcore.spec import StudySpec
+from services.api.executors import BatchLost, ExecutorUnavailable
 from services.api.models import ACTIVE_STATUSES
 from services.api.store import EvaluationOutcome, Store
 
@@ -208,7 +210,13 @@ class StudyRunner(threading.Thread):
             metrics=summarize_runs(runs) if runs and error is None else None,
             workers=sorted(workers), checkpoint=told.checkpoint,
             next_position=driver.position, best_value=best, solution=solution, policy=policy)
-        self.store.finish_evaluation(self.study_id, eval_id, outcome)
+        if not self.store.finish_evaluation(self.study_id, eval_id, outcome,
+                                            owner=self.orch.owner):
+            # the lease was lost (another orchestrator drives the study) or the evaluation was
+            # cancelled: nothing was written; stop driving
+            log.warning("study %s: evaluation %d not stored (lease lost or cancelled)",
+                        self.study_id, eval_id)
+            return False, best
         if policy is not None and driver.policy is not None:
             self.orch._published(self.study_id, driver.policy)
         return True, best
@@ -218,20 +226,31 @@ class StudyRunner(threading.Thread):
                      workers: set[str]) -> str | None | object:
         """Submit every batch not stored yet and store results as they come.
 
-        Returns ``None`` on success, the objective's error message when a run failed, or
-        ``_INTERRUPTED`` when the runner was told to stop.
+        Failure rule (DESIGN.md §5, docs/reliability.md): a batch whose attempt fails — the
+        objective raised or returned NaN/inf, the batch ran past ``batch_timeout``, its worker
+        was lost — is resubmitted, up to ``batch_attempts`` attempts; a batch lost by the broker
+        (an outage) is resubmitted without counting. Returns ``None`` on success, the reason of
+        the last failed attempt when a batch used up its attempts (the evaluation is then
+        failed and its point skipped), or ``_INTERRUPTED`` when the runner was told to stop.
         """
         executor = self.orch.executor
         offsets = np.cumsum([0] + [len(b) for b in batches]).tolist()
-        pending: dict[futures.Future[Any], tuple[int, float]] = {}
+        pending: dict[futures.Future[Any], _Pending] = {}
+        timeout = self.orch.batch_timeout
 
-        def submit(i: int) -> None:
-            attempts = self.store.mark_dispatched(eval_id, i)
-            if attempts > self.orch.batch_attempts:
-                raise StudyFailed(f"batch {i} of evaluation (outer {req.outer}, inner "
-                                  f"{req.inner}) failed {attempts - 1} times")
-            pending[executor.submit(objective, req.z, req.theta, batches[i])] = \
-                (i, time.monotonic())
+        def submit(i: int, counted: bool = True) -> None:
+            attempts = self.store.mark_dispatched(eval_id, i, counted=counted)
+            delay = 0.5
+            while True:
+                try:
+                    fut = executor.submit(objective, req.z, req.theta, batches[i])
+                    break
+                except ExecutorUnavailable as exc:  # the broker is down: wait for it
+                    log.warning("cannot submit batch %d of evaluation %d: %s", i, eval_id, exc)
+                    if self.stop_event.wait(delay):
+                        raise _Stop from None
+                    delay = min(5.0, delay * 2)
+            pending[fut] = _Pending(i, attempts, time.monotonic())
 
         try:
             for i in range(len(batches)):
@@ -243,33 +262,72 @@ class StudyRunner(threading.Thread):
                                        return_when=futures.FIRST_COMPLETED)
                 if self.stop_event.is_set():
                     return _INTERRUPTED
-                if time.monotonic() - last_check > 1.0:
-                    last_check = time.monotonic()
+                now = time.monotonic()
+                if now - last_check > 1.0:
+                    last_check = now
                     if self.store.status_of(self.study_id) == "cancelled":
                         return _INTERRUPTED
+                failures: list[tuple[_Pending, str | None]] = []  # (batch, reason or lost)
                 for fut in done:
-                    i, t0 = pending.pop(fut)
+                    p = pending.pop(fut)
                     try:
                         res = fut.result()
-                    except ObjectiveError as exc:
-                        self.store.batch_failed(eval_id, i, str(exc))
-                        return str(exc)
-                    except Exception as exc:  # noqa: BLE001 - lost worker, broken pool: retry
-                        log.warning("batch %d of evaluation %d failed: %s", i, eval_id, exc)
-                        self.store.batch_failed(eval_id, i, f"{type(exc).__name__}: {exc}")
-                        submit(i)
+                    except BatchLost as exc:
+                        log.warning("batch %d of evaluation %d lost: %s", p.index, eval_id, exc)
+                        failures.append((p, None))
                         continue
-                    seconds = getattr(res, "seconds", None) or (time.monotonic() - t0)
+                    except ObjectiveError as exc:
+                        failures.append((p, str(exc)))
+                        continue
+                    except Exception as exc:  # noqa: BLE001 - lost worker, broken pool
+                        failures.append((p, f"{type(exc).__name__}: {exc}"))
+                        continue
+                    seconds = getattr(res, "seconds", None) or (now - p.submitted)
                     worker = getattr(res, "worker", None) or executor_name(executor)
-                    self.store.store_batch_result(self.study_id, eval_id, i, list(res), worker,
-                                                  seconds, offsets[i])
+                    self.store.store_batch_result(self.study_id, eval_id, p.index, list(res),
+                                                  worker, seconds, offsets[p.index])
                     self.orch._observe_batch(seconds)
-                    results[i] = list(res)
+                    results[p.index] = list(res)
                     workers.add(worker)
+                if timeout is not None:
+                    for fut, p in list(pending.items()):
+                        if p.started is None and (fut.running() or fut.done()):
+                            p.started = now
+                        if p.started is not None and now - p.started > timeout:
+                            fut.cancel()
+                            del pending[fut]
+                            failures.append((p, f"batch timed out after {timeout:g} s "
+                                                f"(CTX_BATCH_TIMEOUT)"))
+                for p, reason in failures:
+                    if reason is None:
+                        submit(p.index, counted=False)
+                        continue
+                    log.warning("batch %d of evaluation %d, attempt %d/%d failed: %s", p.index,
+                                eval_id, p.attempt, self.orch.batch_attempts, reason)
+                    self.store.batch_failed(eval_id, p.index, reason)
+                    if p.attempt >= self.orch.batch_attempts:
+                        return (f"batch {p.index} failed {p.attempt} times; last: {reason}")
+                    submit(p.index)
             return None
+        except _Stop:
+            return _INTERRUPTED
         finally:
             for fut in pending:
                 fut.cancel()
+
+
+@dataclass
+class _Pending:
+    """A submitted batch: its index, attempt number, and when it was submitted and started."""
+
+    index: int
+    attempt: int
+    submitted: float
+    started: float | None = None
+
+
+class _Stop(Exception):
+    """The runner was told to stop while waiting to submit."""
 
 
 _INTERRUPTED = object()
@@ -289,12 +347,14 @@ class Orchestrator:
     """
 
     def __init__(self, store: Store, executor: Executor, *, lease_ttl: float = 30.0,
-                 batch_attempts: int = 3, owner: str | None = None,
-                 scan_orphans: bool = True) -> None:
+                 batch_attempts: int = 3, batch_timeout: float | None = None,
+                 owner: str | None = None, scan_orphans: bool = True) -> None:
         self.store = store
         self.executor = executor
         self.lease_ttl = lease_ttl
         self.batch_attempts = batch_attempts
+        #: Seconds a started batch may run before the orchestrator stops waiting on it.
+        self.batch_timeout = batch_timeout
         self.owner = owner or make_owner_id()
         self.scan_orphans = scan_orphans
         self._runners: dict[str, StudyRunner] = {}

@@ -35,8 +35,9 @@ class Settings(BaseSettings):
     batch_attempts: int = Field(default=3, ge=1, le=100)
     #: Seconds one batch may run (unset: no limit). Celery gets it as the task's
     #: ``soft_time_limit`` (and ``time_limit`` = this + ``batch_timeout_grace``); the
-    #: orchestrator stops waiting on a batch that has run ``batch_timeout + batch_timeout_grace``
-    #: seconds (any executor) and counts a failed attempt "timed out after ...".
+    #: orchestrator stops waiting on a batch that has run ``batch_timeout + 2 ×
+    #: batch_timeout_grace`` seconds since it started (any executor) and counts a failed attempt
+    #: "batch timed out".
     batch_timeout: float | None = Field(default=None, gt=0, le=7 * 24 * 3600)
     #: Seconds added to ``batch_timeout`` for the hard limits (the task's ``time_limit``, the wait).
     batch_timeout_grace: float = Field(default=5.0, ge=0, le=3600)

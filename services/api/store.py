@@ -183,13 +183,15 @@ class Store:
             rows = s.scalars(select(BatchRow).where(BatchRow.evaluation_id == ev.id)).all()
             return ev.id, {b.batch_index: b for b in rows}
 
-    def mark_dispatched(self, evaluation_id: int, batch_index: int) -> int:
-        """Record one more attempt of a batch; returns the attempt count."""
+    def mark_dispatched(self, evaluation_id: int, batch_index: int, counted: bool = True) -> int:
+        """Record one more attempt of a batch (``counted=False``: a resubmission after the
+        executor lost it, not an attempt); returns the attempt count."""
         with self.db.session() as s:
             s.execute(update(BatchRow)
                       .where(BatchRow.evaluation_id == evaluation_id,
                              BatchRow.batch_index == batch_index, BatchRow.status != "done")
-                      .values(status="dispatched", attempts=BatchRow.attempts + 1,
+                      .values(status="dispatched",
+                              attempts=BatchRow.attempts + (1 if counted else 0),
                               started_at=utcnow()))
             return int(s.scalar(select(BatchRow.attempts).where(
                 BatchRow.evaluation_id == evaluation_id,
@@ -228,12 +230,19 @@ class Store:
                       .values(status="failed", error=error, finished_at=utcnow()))
 
     def finish_evaluation(self, study_id: str, evaluation_id: int,
-                          outcome: EvaluationOutcome) -> bool:
+                          outcome: EvaluationOutcome, owner: str | None = None) -> bool:
         """Tell an evaluation: its value and checkpoint, the study's progress, and a solution and
         a policy version when an outer iteration ended. One transaction; compare-and-set on the
-        evaluation being ``running``."""
+        evaluation being ``running`` and, with ``owner``, on the study's lease being held by
+        ``owner`` (a fencing check: an orchestrator that lost its lease writes nothing)."""
         now = utcnow()
         with self.db.session() as s:
+            if owner is not None:
+                held = s.execute(update(StudyRow)
+                                 .where(StudyRow.id == study_id, StudyRow.lease_owner == owner)
+                                 .values(updated_at=now))
+                if held.rowcount != 1:
+                    return False
             ev = s.get(EvaluationRow, evaluation_id)
             if ev is None:
                 return False

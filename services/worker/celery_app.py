@@ -17,8 +17,12 @@ import os
 
 from celery import Celery
 
-#: Seconds a batch may run before Redis redelivers it to another worker (6 h).
-VISIBILITY_TIMEOUT = 6 * 3600
+#: Seconds an unacknowledged batch stays invisible before Redis redelivers it to another worker
+#: (``CTX_VISIBILITY_TIMEOUT``, default 6 h): keep it above the longest batch (and above
+#: ``CTX_BATCH_TIMEOUT``), or a slow batch runs twice. A batch whose worker *process* died is
+#: requeued at once (``task_reject_on_worker_lost``); one whose whole worker host vanished waits
+#: for this timeout.
+VISIBILITY_TIMEOUT = float(os.environ.get("CTX_VISIBILITY_TIMEOUT") or 6 * 3600)
 
 broker_url = os.environ.get("CTX_BROKER_URL") or "redis://127.0.0.1:6379/0"
 result_backend = os.environ.get("CTX_RESULT_BACKEND") or broker_url
