@@ -6,7 +6,7 @@
   const { el, fmt } = ctx;
   const id = ctx.studyId();
   const base = `/studies/${encodeURIComponent(id)}`;
-  const PAGE = 20;
+  const PAGE = 10;
   const FETCH = 1000;
   const PLOT_CONFIG = { responsive: true, displaylogo: false };
   const state = { study: null, evals: [], count: 0, page: 0, policyVersion: -1 };
@@ -24,7 +24,8 @@
     document.getElementById("status").replaceChildren(ctx.badge(s.status));
     const facts = [
       ["id", el("code", {}, s.id)],
-      ["objective", `${spec.objective.name} (${spec.objective.simulations} simulations per J)`],
+      ["objective", `${spec.objective.name} (${spec.objective.simulations} ` +
+                    `simulation${spec.objective.simulations === 1 ? "" : "s"} per J)`],
       ["sense", spec.sense],
       ["contexts θ", dims(spec.contexts)],
       ["variables z", dims(spec.variables)],
@@ -161,7 +162,7 @@
     const samples = grid.samples;
     return [{
       type: "heatmap", name: v.name, x: grid.axes[cx], y: grid.axes[cy], z: grid.mean[v.name],
-      customdata: grid.std[v.name], zmin: v.low, zmax: v.high, colorscale: "Viridis",
+      customdata: grid.std[v.name], colorscale: "Viridis",
       colorbar: { title: { text: v.name }, thickness: 12 },
       hovertemplate: `${cx}=%{x:.4g}<br>${cy}=%{y:.4g}<br>μ=%{z:.4g}<br>σ=%{customdata:.4g}` +
         `<extra>${v.name}</extra>`,
