@@ -113,6 +113,45 @@ def run(spec_path: Path = typer.Argument(..., help="study spec (YAML)"),
     raise typer.Exit(code)
 
 
+@app.command()
+def evaluate(
+    study: str = typer.Option(None, "--study", help="study id in the store (CTX_DATABASE_URL)"),
+    policy: Path = typer.Option(None, "--policy", help="policy artifact (policy.json)"),
+    surrogate: Path = typer.Option(None, "--surrogate", help="surrogate.json (adaptive #2)"),
+    runs: int = typer.Option(10000, "--runs", min=1, help="randomized scenarios"),
+    workers: int = typer.Option(None, "--workers", help="local worker processes "
+                                "(default: CPU count; 0 runs in this process)"),
+    out: Path = typer.Option(Path("runs/evaluate"), "--out", help="output directory"),
+    seed: int = typer.Option(0, "--seed", help="seed of the scenario list"),
+    batch_size: int = typer.Option(2, "--batch-size", min=1, help="runs per worker task"),
+    max_new_runs: int = typer.Option(None, "--max-new-runs", min=0,
+                                     help="stop after this many new runs (resume later)"),
+    controllers: str = typer.Option(None, "--controllers",
+                                    help="comma-separated subset, e.g. adaptive1,fixed_time"),
+    figures: bool = typer.Option(True, "--figures/--no-figures", help="heat maps, trajectories"),
+    argmax_tol: float = typer.Option(0.02, "--argmax-tol", min=0.0,
+                                     help="adaptive #2 re-solves when θ̂ moved more (log10)"),
+) -> None:
+    """Table II of the paper: adapted and fixed MPCs on one list of randomized scenarios.
+
+    Resumable: runs are appended to DIR/runs.jsonl; the same command skips stored runs.
+    """
+    from services.evaluate import EvaluateError, load_files, load_study
+    from services.evaluate import evaluate as run_eval
+
+    if (study is None) == (policy is None):
+        _fail("give exactly one of --study ID or --policy policy.json")
+    try:
+        inputs = load_study(study) if study else load_files(policy, surrogate)
+        code = run_eval(inputs, runs=runs, out=out, workers=workers, seed=seed,
+                        batch_size=batch_size, max_new_runs=max_new_runs,
+                        controllers=controllers.split(",") if controllers else None,
+                        figures=figures, argmax_tol=argmax_tol)
+    except EvaluateError as exc:
+        _fail(str(exc))
+    raise typer.Exit(code)
+
+
 BENCH_DIR = Path(__file__).resolve().parent.parent / "bench"
 
 
