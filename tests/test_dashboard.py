@@ -61,6 +61,16 @@ LONG_SPEC = {
     "seed": 2,
 }
 
+LINE_SPEC = {
+    "name": "quadratic-1d",
+    "objective": {"name": "synthetic.quadratic1d", "simulations": 1, "batch_size": 1},
+    "contexts": [{"name": "t", "low": 0.0, "high": 2.0}],
+    "variables": [{"name": "z", "low": -1.0, "high": 2.0}],
+    "outer": {"iterations": 2, "initial": 1},
+    "inner": {"iterations": 2, "initial": 2},
+    "seed": 4,
+}
+
 
 @dataclass
 class Server:
@@ -69,6 +79,7 @@ class Server:
     http: httpx.Client
     done_id: str
     long_id: str
+    line_id: str
 
     def status_in_db(self, study_id: str) -> str:
         with sqlite3.connect(self.db) as conn:
@@ -104,7 +115,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     try:
         with httpx.Client(base_url=url, timeout=10) as http:
             ids = []
-            for spec in (DONE_SPEC, LONG_SPEC):  # long is the newest
+            for spec in (DONE_SPEC, LONG_SPEC, LINE_SPEC):  # newest last
                 r = http.post("/studies", json=spec, headers=AUTH)
                 assert r.status_code == 201, r.text
                 ids.append(r.json()["id"])
@@ -249,9 +260,9 @@ def test_studies_page_lists_every_study_newest_first(server: Server, page) -> No
     page.goto(server.url + "/")
     rows = page.locator("#studies tbody tr")
     page.wait_for_selector(f'#studies tbody tr[data-id="{server.done_id}"]')
-    assert rows.count() == 2
-    assert [rows.nth(i).get_attribute("data-id") for i in range(2)] == [server.long_id,
-                                                                      server.done_id]
+    assert rows.count() == 3
+    assert [rows.nth(i).get_attribute("data-id") for i in range(3)] == [
+        server.line_id, server.long_id, server.done_id]
     done = page.locator(f'#studies tbody tr[data-id="{server.done_id}"]')
     done.locator('.badge[data-status="completed"]').wait_for()
     body = server.http.get(f"/studies/{server.done_id}").json()
@@ -340,3 +351,22 @@ def test_try_page_answers_like_the_policy_endpoint(server: Server, page) -> None
                 expected["std"][name]
         if in_domain:
             _screenshot(page, "try.png")
+
+
+def test_one_context_dimension_is_a_line_with_its_band(server: Server, page) -> None:
+    sid = server.line_id
+    server.wait(sid, ("completed",))
+    page.goto(f"{server.url}/ui/studies/{sid}")
+    page.wait_for_selector("#policy-0 .scatterlayer .trace")
+    grid = server.http.get(f"/studies/{sid}/policy/grid?n=41").json()
+    traces = page.evaluate("""() => document.querySelector('#policy-0').data.map(
+        (t) => ({type: t.type, fill: t.fill || null, n: t.x.length, y: t.y}))""")
+    assert [(t["type"], t["fill"], t["n"]) for t in traces] == [
+        ("scatter", None, 41), ("scatter", "tonexty", 41), ("scatter", None, 41),
+        ("scatter", None, 2)]
+    mu, sd = np.asarray(grid["mean"]["z"]), np.asarray(grid["std"]["z"])
+    np.testing.assert_allclose(traces[2]["y"], mu, rtol=0, atol=0)
+    np.testing.assert_allclose(traces[1]["y"], mu + 2 * sd, rtol=1e-12)
+    np.testing.assert_allclose(traces[0]["y"], mu - 2 * sd, rtol=1e-12)
+    assert traces[3]["y"] == [z[0] for z in grid["samples"]["variables"]]
+    assert page.locator("#solutions tbody tr").count() == 2
