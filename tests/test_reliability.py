@@ -1,0 +1,482 @@
+"""Fault tests (issue 6) with real processes: PostgreSQL, Redis, Celery workers, ``ctx serve``.
+
+1. a Celery worker process SIGKILLed mid-batch: the batch is redelivered, the study ends with the
+   evaluations of an undisturbed ``run_study``, each batch stored once;
+2. the API process SIGKILLed mid-study and restarted: the study resumes from SQL, same
+   evaluations and policy;
+3. the broker (a private ``redis-server``) killed mid-study and restarted: the study waits, then
+   completes;
+4. an objective that raises, returns NaN/inf or hangs past the batch timeout: retried, then the
+   evaluation is failed with its reason and the study goes on exactly as ``run_study`` does;
+5. two API processes on one database: one lease owner; the other takes over after the lease
+   expires when the owner stops;
+6. a duplicated batch delivery changes nothing stored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from service_fixtures import (  # noqa: F401
+    CTX,
+    REDIS_HOST,
+    REDIS_PORT,
+    ROOT,
+    free_port,
+    pg_url,
+    process_group,
+    require_service,
+    start_process,
+    wait_status,
+)
+from sqlalchemy import func, select
+
+import ctxcore
+from ctxcore.policy import Policy
+from services.api.db import Database
+from services.api.main import create_app
+from services.api.models import BatchRow, EvaluationRow, RunRow, StudyRow
+from services.api.settings import Settings
+
+if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
+    sys.path.insert(0, str(ROOT))
+
+REDIS_DB = 9  # this file's Redis database (12, 13 belong to other tests and benchmarks)
+MODULE = "tests.reliability_objectives"
+ENV = {"PYTHONPATH": str(ROOT), "CTX_TORCH_THREADS": "1"}
+
+SPEC = {
+    "name": "faults",
+    "objective": {"name": f"{MODULE}:slow", "simulations": 2, "batch_size": 1},
+    "contexts": [{"name": "t", "low": 0.0, "high": 2.0}],
+    "variables": [{"name": "z", "low": -1.0, "high": 2.0}],
+    "outer": {"iterations": 2, "initial": 1},
+    "inner": {"iterations": 2, "initial": 2},
+    "seed": 5,
+}
+
+
+def reference(spec: dict) -> ctxcore.StudyResult:
+    """The undisturbed run: the same spec on the registered objective, in this process."""
+    return ctxcore.run_study(ctxcore.StudySpec.model_validate(
+        {**spec, "objective": {**spec["objective"], "name": "synthetic.quadratic1d"}}))
+
+
+def assert_same_evaluations(evs: list[dict], ref: ctxcore.StudyResult) -> None:
+    assert [(e["outer"], e["inner"]) for e in evs] == [(e.outer, e.inner) for e in
+                                                        ref.evaluations]
+    assert [e["value"] for e in evs] == [e.value for e in ref.evaluations]
+    assert [e["variables"]["z"] for e in evs] == [e.request.z[0] for e in ref.evaluations]
+
+
+def stored_once(url: str, n_evals: int, runs_per_eval: int) -> list[BatchRow]:
+    """Every batch done and stored once: one run row per (evaluation, run index)."""
+    db = Database(url)
+    try:
+        with db.session() as s:
+            batches = list(s.scalars(select(BatchRow)).all())
+            n_runs = s.scalar(select(func.count()).select_from(RunRow))
+            n_distinct = s.scalar(select(func.count()).select_from(
+                select(RunRow.evaluation_id, RunRow.run_index).distinct().subquery()))
+            n_ev = s.scalar(select(func.count()).select_from(EvaluationRow))
+    finally:
+        db.dispose()
+    assert n_ev == n_evals
+    assert all(b.status == "done" for b in batches)
+    assert n_runs == n_distinct == n_evals * runs_per_eval
+    return batches
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+        time.sleep(interval)
+
+
+def start_worker(broker: str, log: Path, extra: dict[str, str] | None = None
+                 ) -> subprocess.Popen[bytes]:
+    """``ctx worker -c 1`` (prefork: one child runs the tasks), ready to take tasks."""
+    proc = start_process([CTX, "worker", "-c", "1", "-n", f"rel-{uuid.uuid4().hex[:6]}@%h"],
+                         {**ENV, "CTX_BROKER_URL": broker, **(extra or {})}, log)
+    deadline = time.monotonic() + 90
+    while b"ready." not in log.read_bytes():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail(f"worker did not start:\n{log.read_text()[-3000:]}")
+        time.sleep(0.3)
+    return proc
+
+
+def start_server(env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
+    port = free_port()
+    proc = start_process([CTX, "serve", "--port", str(port), "--log-level", "warning"],
+                         {**ENV, **env}, log)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=2).status_code in (200, 503):
+                return proc, base
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"ctx serve did not start:\n{log.read_text()[-3000:]}")
+        time.sleep(0.3)
+
+
+def kill(proc: subprocess.Popen[bytes]) -> None:
+    """SIGKILL the whole process group (no cleanup of any kind)."""
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def broker() -> str:
+    require_service("Redis", REDIS_HOST, REDIS_PORT)
+    import redis
+
+    redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=REDIS_DB).flushdb()
+    return f"redis://{REDIS_HOST}:{REDIS_PORT}/{REDIS_DB}"
+
+
+@pytest.fixture
+def marks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    d = tmp_path / "marks"
+    d.mkdir()
+    monkeypatch.setenv("CTX_TEST_MARKS", str(d))
+    return d
+
+
+def _pids(marks: Path) -> list[int]:
+    files = sorted(marks.iterdir(), key=lambda p: int(p.name.split("-")[2]))
+    return [int(p.name.split("-")[0]) for p in files]
+
+
+# -- 1. a worker process dies mid-batch ------------------------------------------------------
+@pytest.mark.timeout(150)
+def test_killed_worker_batch_is_redelivered(pg_url: str, broker: str, marks: Path,  # noqa: F811
+                                            process_group, tmp_path: Path) -> None:  # noqa: F811
+    worker = start_worker(broker, tmp_path / "worker.log",
+                          {"CTX_TEST_SLEEP": "0.4", "CTX_VISIBILITY_TIMEOUT": "5"})
+    process_group.append(worker)
+    spec = {**SPEC, "outer": {"iterations": 1, "initial": 1}}
+    settings = Settings(database_url=pg_url, broker_url=broker, lease_ttl=10,
+                        objective_modules=MODULE)
+    with TestClient(create_app(settings)) as client:
+        sid = client.post("/studies", json=spec).json()["id"]
+        # the prefork child writes a mark as each run starts: kill it in the middle of a run
+        victim = wait_for(lambda: _pids(marks), 60, "a batch to start")[0]
+        assert victim != worker.pid
+        os.kill(victim, signal.SIGKILL)
+        body = wait_status(client, sid, timeout=90)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    ref = reference(spec)
+    assert_same_evaluations(evs, ref)
+    pids = _pids(marks)
+    assert pids.count(victim) == 1 and len(set(pids)) >= 2  # redelivered to a new child
+    # Celery redelivered the killed batch (acks_late + reject_on_worker_lost): the orchestrator
+    # never resubmitted it, and every batch was stored exactly once
+    batches = stored_once(pg_url, len(ref.evaluations), 2)
+    assert all(b.attempts == 1 for b in batches)
+    assert str(victim) not in " ".join(b.worker or "" for b in batches)
+    assert worker.poll() is None  # the worker's main process survived and went on
+
+
+# -- 2. the API process dies mid-study ---------------------------------------------------------
+@pytest.mark.timeout(180)
+def test_killed_api_process_resumes_from_sql(pg_url: str, process_group,  # noqa: F811
+                                             tmp_path: Path) -> None:
+    env = {"CTX_DATABASE_URL": pg_url, "CTX_WORKERS": "0", "CTX_LEASE_TTL": "30",
+           "CTX_OBJECTIVE_MODULES": MODULE, "CTX_TEST_SLEEP": "0.15"}
+    first, base = start_server(env, tmp_path / "serve1.log")
+    process_group.append(first)
+    sid = httpx.post(f"{base}/studies", json=SPEC, timeout=10).json()["id"]
+    wait_for(lambda: httpx.get(f"{base}/studies/{sid}").json()["progress"]["evaluations"] >= 3,
+             60, "three evaluations")
+    kill(first)
+    db = Database(pg_url)
+    try:
+        with db.session() as s:
+            row = s.get(StudyRow, sid)
+            assert row.status == "running" and row.lease_owner  # a lease left behind
+            done_before = row.evaluations_done
+    finally:
+        db.dispose()
+    assert done_before < ctxcore.StudySpec.model_validate(SPEC).total_evaluations
+    second, base = start_server(env, tmp_path / "serve2.log")  # lease ttl 30 s: no waiting
+    process_group.append(second)
+    with httpx.Client(base_url=base, timeout=10) as client:
+        body = wait_status(client, sid, timeout=90)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+        art = client.get(f"/studies/{sid}/policy").json()
+    ref = reference(SPEC)
+    assert_same_evaluations(evs, ref)
+    stored_once(pg_url, len(ref.evaluations), 2)
+    policy = Policy.from_json(json.dumps(art))
+    assert policy.version == ref.policy.version
+    for t in (0.1, 0.9, 1.7):
+        assert float(policy.predict([t]).mean[0]) == pytest.approx(
+            float(ref.policy.predict([t]).mean[0]), abs=1e-9)
+
+
+# -- 3. the broker goes away and comes back ------------------------------------------------------
+@pytest.fixture
+def own_redis(tmp_path: Path) -> Iterator[dict]:
+    """A private ``redis-server`` on a free port (never the machine's 6379), restartable."""
+    exe = "/usr/bin/redis-server"
+    if not Path(exe).exists():
+        msg = "redis-server is not installed"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    port = free_port()
+    state: dict = {"port": port, "proc": None}
+
+    def start() -> None:
+        proc = start_process([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                              "--appendonly", "no", "--daemonize", "no"], {},
+                             tmp_path / f"redis-{time.time_ns()}.log")
+        state["proc"] = proc
+        wait_for(lambda: _accepts(port), 20, "redis-server to listen")
+
+    state["start"] = start
+    start()
+    try:
+        yield state
+    finally:
+        if state["proc"] is not None and state["proc"].poll() is None:
+            kill(state["proc"])
+
+
+def _accepts(port: int) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.mark.timeout(180)
+def test_broker_outage_study_waits_then_completes(pg_url: str, own_redis: dict,  # noqa: F811
+                                                 process_group, tmp_path: Path) -> None:  # noqa: F811
+    url = f"redis://127.0.0.1:{own_redis['port']}/0"
+    process_group.append(start_worker(url, tmp_path / "worker.log", {"CTX_TEST_SLEEP": "0.3"}))
+    settings = Settings(database_url=pg_url, broker_url=url, lease_ttl=10,
+                        objective_modules=MODULE)
+    with TestClient(create_app(settings)) as client:
+        sid = client.post("/studies", json=SPEC).json()["id"]
+        wait_for(lambda: client.get(f"/studies/{sid}").json()["progress"]["evaluations"] >= 2,
+                 60, "two evaluations")
+        kill(own_redis["proc"])
+        time.sleep(4)
+        during = client.get(f"/studies/{sid}").json()
+        assert during["status"] == "running", during  # waiting, not failed
+        assert client.get("/healthz").json()["broker"].startswith("error")
+        own_redis["start"]()
+        body = wait_status(client, sid, timeout=120)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    ref = reference(SPEC)
+    assert_same_evaluations(evs, ref)
+    assert all(e["status"] == "done" for e in evs)
+    stored_once(pg_url, len(ref.evaluations), 2)
+
+
+# -- 4. objectives that fail -------------------------------------------------------------------
+FAULTY = {**SPEC, "objective": {"name": f"{MODULE}:raises", "simulations": 2, "batch_size": 1},
+          "outer": {"iterations": 1, "initial": 1}, "inner": {"iterations": 2, "initial": 4}}
+
+
+def _check_failure_rule(evs: list[dict], batches_of: dict, reason: str, attempts: int,
+                        spec: dict) -> None:
+    from tests import reliability_objectives as ro
+
+    ref = ctxcore.run_study(ctxcore.StudySpec.model_validate(spec), objective=ro.raises)
+    # same requests, same statuses, same values as run_study: a failed point is skipped
+    assert [e["status"] for e in evs] == [e.status for e in ref.evaluations]
+    assert [e["value"] for e in evs] == [e.value for e in ref.evaluations]
+    assert [e["variables"]["z"] for e in evs] == [e.request.z[0] for e in ref.evaluations]
+    failed = [e for e in evs if e["status"] == "failed"]
+    assert failed and len(failed) < len(evs)
+    for e in failed:
+        assert e["value"] is None and e["variables"]["z"] > ro.FAIL_ABOVE
+        assert f"failed {attempts} times" in e["error"] and reason in e["error"], e["error"]
+        assert e["metrics"] is None
+    assert all(e["error"] is None and e["value"] is not None for e in evs if e not in failed)
+    # the failing batches were attempted exactly `attempts` times
+    assert {b.attempts for b in batches_of["failed"]} == {attempts}
+    assert {b.attempts for b in batches_of["done"]} == {1}
+
+
+def _batches(url: str) -> dict[str, list[BatchRow]]:
+    db = Database(url)
+    try:
+        with db.session() as s:
+            rows = list(s.scalars(select(BatchRow)).all())
+    finally:
+        db.dispose()
+    return {"failed": [b for b in rows if b.status == "failed"],
+            "done": [b for b in rows if b.status == "done"]}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("name", "reason"), [
+    ("raises", "ValueError: z="), ("returns_nan", "non-finite value nan"),
+    ("returns_inf", "non-finite value inf")])
+def test_failing_objective_is_retried_then_skipped(tmp_path: Path, name: str, reason: str
+                                                   ) -> None:
+    url = f"sqlite:///{tmp_path / 'f.db'}"
+    settings = Settings(database_url=url, workers=0, batch_attempts=2,
+                        objective_modules=MODULE)
+    spec = {**FAULTY, "objective": {**FAULTY["objective"], "name": f"{MODULE}:{name}"}}
+    with TestClient(create_app(settings)) as client:
+        sid = client.post("/studies", json=spec).json()["id"]
+        body = wait_status(client, sid, timeout=90)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    _check_failure_rule(evs, _batches(url), reason, attempts=2, spec=spec)
+
+
+@pytest.mark.timeout(150)
+def test_hanging_batch_times_out_then_skipped(pg_url: str, broker: str, marks: Path,  # noqa: F811
+                                             process_group, tmp_path: Path) -> None:  # noqa: F811
+    process_group.append(start_worker(broker, tmp_path / "worker.log"))
+    settings = Settings(database_url=pg_url, broker_url=broker, batch_attempts=2,
+                        batch_timeout=1.0, batch_timeout_grace=1.0, objective_modules=MODULE)
+    spec = {**FAULTY, "objective": {**FAULTY["objective"], "name": f"{MODULE}:hangs",
+                                    "simulations": 1}}
+    with TestClient(create_app(settings)) as client:
+        t0 = time.monotonic()
+        sid = client.post("/studies", json=spec).json()["id"]
+        body = wait_status(client, sid, timeout=120)
+        elapsed = time.monotonic() - t0
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    failed = [e for e in evs if e["status"] == "failed"]
+    assert failed
+    # the worker's soft time limit stopped each hanging run (no 60 s sleep was waited out)
+    assert elapsed < 60 * len(failed)
+    for e in failed:
+        assert "SoftTimeLimitExceeded" in e["error"] or "timed out" in e["error"], e["error"]
+    # the same rule as run_study on the equivalent raising objective
+    _check_failure_rule(evs, _batches(pg_url), "", attempts=2, spec=spec)
+
+
+# -- 5. two API processes on one database ----------------------------------------------------
+def _owner(url: str, sid: str) -> tuple[str | None, str]:
+    db = Database(url)
+    try:
+        with db.session() as s:
+            row = s.get(StudyRow, sid)
+            return row.lease_owner, row.status
+    finally:
+        db.dispose()
+
+
+@pytest.mark.timeout(180)
+def test_two_api_processes_one_driver_and_takeover(pg_url: str, process_group,  # noqa: F811
+                                                   tmp_path: Path) -> None:
+    ttl = 4.0
+    env = {"CTX_DATABASE_URL": pg_url, "CTX_WORKERS": "0", "CTX_LEASE_TTL": str(ttl),
+           "CTX_OBJECTIVE_MODULES": MODULE, "CTX_TEST_SLEEP": "0.15"}
+    a, base_a = start_server(env, tmp_path / "a.log")
+    process_group.append(a)
+    b, base_b = start_server(env, tmp_path / "b.log")
+    process_group.append(b)
+    sid = httpx.post(f"{base_a}/studies", json=SPEC, timeout=10).json()["id"]
+    owner = wait_for(lambda: _owner(pg_url, sid)[0], 30, "a lease owner")
+    assert f":{a.pid}:" in owner
+    # B scans for orphans every ttl/3 s; for two lease periods it never drives the study
+    deadline = time.monotonic() + 2 * ttl
+    while time.monotonic() < deadline:
+        o, status = _owner(pg_url, sid)
+        assert status == "completed" or f":{a.pid}:" in (o or ""), o
+        time.sleep(0.2)
+    done = httpx.get(f"{base_b}/studies/{sid}").json()["progress"]["evaluations"]
+    assert 0 < done < ctxcore.StudySpec.model_validate(SPEC).total_evaluations
+    # A stops without a word (frozen, then killed): its pid still exists while frozen, so B
+    # may take the study only when the lease has expired
+    os.killpg(a.pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    new_owner = wait_for(lambda: (o := _owner(pg_url, sid)[0]) and f":{b.pid}:" in o and o,
+                         4 * ttl, "B to take over")
+    assert time.monotonic() - t_stop >= ttl - 1.5, "taken before the lease expired"
+    kill(a)
+    assert new_owner != owner
+    with httpx.Client(base_url=base_b, timeout=10) as client:
+        body = wait_status(client, sid, timeout=90)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    ref = reference(SPEC)
+    assert_same_evaluations(evs, ref)  # nothing duplicated, nothing lost
+    stored_once(pg_url, len(ref.evaluations), 2)
+
+
+# -- 6. a duplicated delivery --------------------------------------------------------------------
+@pytest.mark.timeout(120)
+def test_duplicate_delivery_changes_nothing(pg_url: str, broker: str,  # noqa: F811
+                                            process_group, tmp_path: Path) -> None:  # noqa: F811
+    from services.api.db import upgrade
+    from services.api.executors import CeleryExecutor
+    from services.api.store import EvaluationOutcome, Store
+
+    process_group.append(start_worker(broker, tmp_path / "worker.log"))
+    upgrade(pg_url)
+    db = Database(pg_url)
+    store = Store(db)
+    executor = CeleryExecutor(broker)
+    try:
+        study = store.create_study("dup", SPEC)
+        eval_id, _ = store.open_evaluation(study.id, 0, 0, 0, "sobol", [0.3], [1.1], [7, 8],
+                                           [[7], [8]])
+        handle = ctxcore.objectives.get(f"{MODULE}:slow")
+        # the same task sent twice by hand: both deliveries run, the second store is a no-op
+        first = executor.submit(handle, [0.3], [1.1], [7]).result(60)
+        second = executor.submit(handle, [0.3], [1.1], [7]).result(60)
+        assert list(first) == list(second)
+        assert store.store_batch_result(study.id, eval_id, 0, list(first), first.worker, 0.1, 0)
+        assert not store.store_batch_result(study.id, eval_id, 0, list(second), "other", 0.2, 0)
+        # even a different payload for a stored key is ignored
+        assert not store.store_batch_result(study.id, eval_id, 0, [{"value": 99.0}], "x", 0.3, 0)
+        runs = store.runs(eval_id)
+        assert [(r.run_index, r.seed, r.value) for r in runs] == [(0, 7, first[0]["value"])]
+        assert store.get_study(study.id).simulations_done == 1
+        b0 = store.batches(eval_id)[0]
+        assert (b0.worker, b0.results) == (first.worker, list(first))
+        # the tell is once too
+        outcome = EvaluationOutcome(value=1.0, status="done", error=None, metrics=None,
+                                    workers=[], checkpoint={}, next_position=(0, 1),
+                                    best_value=1.0)
+        assert store.finish_evaluation(study.id, eval_id, outcome)
+        assert not store.finish_evaluation(study.id, eval_id, outcome)
+        assert store.get_study(study.id).evaluations_done == 1
+        # an orchestrator without the lease cannot tell (fencing)
+        ev2, _ = store.open_evaluation(study.id, 1, 0, 1, "sobol", [0.5], [1.1], [7, 8],
+                                       [[7], [8]])
+        assert store.acquire_lease(study.id, "owner-a", 30)
+        assert not store.finish_evaluation(study.id, ev2, outcome, owner="owner-b")
+        assert store.finish_evaluation(study.id, ev2, outcome, owner="owner-a")
+        assert store.get_study(study.id).evaluations_done == 2
+    finally:
+        executor.close()
+        db.dispose()
