@@ -175,6 +175,41 @@ def _screenshot(pg, name: str) -> None:
     pg.screenshot(path=str(SCREENSHOTS / name))
 
 
+# -- lifecycle first: the long study is cancelled early, the others then run alone
+def test_pause_resume_cancel_from_the_study_page(server: Server, page) -> None:
+    sid = server.long_id
+    server.wait(sid, ("running",), timeout=30)
+    page.goto(f"{server.url}/ui/studies/{sid}")
+    page.wait_for_selector('#status .badge[data-status="running"]')
+    assert page.locator("#pause").is_enabled() and page.locator("#resume").is_disabled()
+
+    # a token is configured: pause asks for it; a wrong one is refused and asked again
+    page.click("#pause")
+    page.wait_for_selector("#token-dialog[open]")
+    assert "requires a token" in page.locator("#token-dialog .msg").inner_text()
+    page.fill("#token-input", "wrong")
+    page.click("#token-ok")
+    page.wait_for_function("document.querySelector('#token-dialog .msg').textContent"
+                           ".includes('refused')")
+    page.fill("#token-input", TOKEN)
+    page.click("#token-ok")
+    page.wait_for_selector('#status .badge[data-status="paused"]')
+    assert server.status_in_db(sid) == "paused"
+    assert page.locator("#resume").is_enabled() and page.locator("#pause").is_disabled()
+
+    # resume: the stored token is reused; the page follows the study back to running
+    page.click("#resume")
+    page.wait_for_selector('#status .badge[data-status="running"]')
+    assert server.status_in_db(sid) in ("queued", "running")
+    assert not page.locator("#token-dialog[open]").count()
+
+    page.once("dialog", lambda d: d.accept())  # "Cancel this study?"
+    page.click("#cancel")
+    page.wait_for_selector('#status .badge[data-status="cancelled"]')
+    assert server.status_in_db(sid) == "cancelled"
+    assert page.locator("#cancel").is_disabled()
+
+
 # -- the server side, no browser -------------------------------------------------------------
 def test_files_are_served_by_the_app_without_any_external_url(server: Server) -> None:
     js = server.http.get("/ui/vendor/plotly.min.js")
@@ -216,45 +251,7 @@ def test_policy_grid_is_the_numpy_policy_on_a_grid(server: Server) -> None:
     assert server.http.get("/studies/nope/policy/grid").status_code == 404
 
 
-# -- in the browser --------------------------------------------------------------------------
-def _badge(pg) -> str:
-    return pg.locator("#status .badge").get_attribute("data-status")
-
-
-def test_pause_resume_cancel_from_the_study_page(server: Server, page) -> None:
-    sid = server.long_id
-    server.wait(sid, ("running",), timeout=30)
-    page.goto(f"{server.url}/ui/studies/{sid}")
-    page.wait_for_selector('#status .badge[data-status="running"]')
-    assert page.locator("#pause").is_enabled() and page.locator("#resume").is_disabled()
-
-    # a token is configured: pause asks for it; a wrong one is refused and asked again
-    page.click("#pause")
-    page.wait_for_selector("#token-dialog[open]")
-    assert "requires a token" in page.locator("#token-dialog .msg").inner_text()
-    page.fill("#token-input", "wrong")
-    page.click("#token-ok")
-    page.wait_for_function("document.querySelector('#token-dialog .msg').textContent"
-                           ".includes('refused')")
-    page.fill("#token-input", TOKEN)
-    page.click("#token-ok")
-    page.wait_for_selector('#status .badge[data-status="paused"]')
-    assert server.status_in_db(sid) == "paused"
-    assert page.locator("#resume").is_enabled() and page.locator("#pause").is_disabled()
-
-    # resume: the stored token is reused; the page follows the study back to running
-    page.click("#resume")
-    page.wait_for_selector('#status .badge[data-status="running"]')
-    assert server.status_in_db(sid) in ("queued", "running")
-    assert not page.locator("#token-dialog[open]").count()
-
-    page.once("dialog", lambda d: d.accept())  # "Cancel this study?"
-    page.click("#cancel")
-    page.wait_for_selector('#status .badge[data-status="cancelled"]')
-    assert server.status_in_db(sid) == "cancelled"
-    assert page.locator("#cancel").is_disabled()
-
-
+# -- pages ---------------------------------------------------------------------------------
 def test_studies_page_lists_every_study_newest_first(server: Server, page) -> None:
     server.wait(server.done_id, ("completed",))
     page.goto(server.url + "/")
@@ -349,8 +346,15 @@ def test_try_page_answers_like_the_policy_endpoint(server: Server, page) -> None
                 expected["variables"][name]
             assert float(row.locator(".std").get_attribute("data-value")) == \
                 expected["std"][name]
+        # the policy plot marks the context asked for
+        mark = page.evaluate("() => document.getElementById('try-plot').data.at(-1)")
+        assert (mark["x"], mark["y"]) == ([context[0]], [context[1]])
         if in_domain:
             _screenshot(page, "try.png")
+    page.select_option("#plot-variable", "1")
+    page.wait_for_function("document.getElementById('try-plot').layout.title.text"
+                           ".startsWith('z2')")
+    assert page.evaluate("() => document.getElementById('try-plot').data[0].type") == "heatmap"
 
 
 def test_one_context_dimension_is_a_line_with_its_band(server: Server, page) -> None:
