@@ -181,106 +181,171 @@ def histogram_quantiles(hist: Mapping[int, int], qs: Sequence[float]) -> list[fl
 
 
 # -- adaptive #2 ----------------------------------------------------------------------------
-class MeanArgmax:
-    """``θ̂ ↦ argmax_z μ_o(z, θ̂)`` per control step, made tractable by a re-solve rule.
+_ROOT3, _ROOT5 = math.sqrt(3.0), math.sqrt(5.0)
 
-    Rule (timed in the report):
 
-    1. the first call of a run solves globally: ``Surrogate.mean_argmax`` (multi-start
-       L-BFGS-B, 8 restarts from 256 raw samples, seeded);
-    2. a later call whose ``θ̂`` is within ``tol`` (max-norm, log10 units; default 0.02) of the
-       ``θ̂`` of the last solve returns the last ``z``;
-    3. otherwise it re-solves locally: L-BFGS-B from the previous ``z`` and from the best of a
-       fixed 32-point Sobol set of ``z`` (scored in one batched posterior call), keeping the
-       better — a warm start that still sees a jump of ``θ̂`` to another basin.
+class SurrogateMean:
+    """The posterior mean ``μ_o(z, θ)`` of a fitted :class:`~ctxcore.models.surrogate.Surrogate`
+    in closed form, numpy only, with its gradient in ``z``.
 
-    ``μ_o`` is the posterior mean of the (possibly warped, standardized) ``sign·J``; both maps
-    are monotone, so its argmax is the argmax of the modelled performance.
+    ``μ_o = m_y + s_y (c + Σ_i α_i s² κ_z(z, z_i) κ_θ(θ, θ_i))`` with ``α = (K + σ²I)⁻¹(y − c)``
+    computed once from the model's hyperparameters (``m_y, s_y`` the outcome standardization;
+    values are those of the warped ``sign·J`` the GP models). With θ fixed the ``κ_θ`` factor is
+    one weight per training point, so a query costs one ``N``-term sum: microseconds, where a
+    BoTorch posterior call with autograd costs milliseconds.
     """
 
-    def __init__(self, surrogate: Any, *, tol: float = 0.02, raw: int = 32, seed: int = 0,
-                 maxiter: int = 50) -> None:
+    def __init__(self, surrogate: Any) -> None:
         import torch
-        from torch.quasirandom import SobolEngine
 
+        from ctxcore.models.common import exact
+
+        model = surrogate.model
         self.surrogate = surrogate
-        self.model = surrogate.model
+        self.dz = surrogate.dz
+        self.kernel = surrogate.kernel
+        with torch.no_grad(), exact():
+            X = model.train_inputs[0]
+            K = model.covar_module(X).to_dense().numpy()
+            noise = float(model.likelihood.noise.reshape(-1)[0])
+            y = model.train_targets.numpy()
+            c = float(model.mean_module.constant)
+            kz, kt = model.covar_module.base_kernel.kernels
+            self._ls_z = kz.lengthscale.reshape(-1).numpy().copy()
+            self._ls_t = kt.lengthscale.reshape(-1).numpy().copy()
+            s2 = float(model.covar_module.outputscale)
+            tf = model.outcome_transform
+            self._y_mean = float(tf.means.reshape(-1)[0])
+            self._y_std = float(tf.stdvs.reshape(-1)[0])
+        L = np.linalg.cholesky(K + noise * np.eye(len(K)))
+        self._alpha = s2 * np.linalg.solve(L.T, np.linalg.solve(L, y - c))
+        self._c = c
+        self._Z = X.numpy()[:, : self.dz].copy()
+        self._T = X.numpy()[:, self.dz:].copy()
+
+    def _k(self, d: np.ndarray) -> np.ndarray:
+        if self.kernel == "matern32":
+            return (1.0 + _ROOT3 * d) * np.exp(-_ROOT3 * d)
+        if self.kernel == "matern52":
+            return (1.0 + _ROOT5 * d + 5.0 * d * d / 3.0) * np.exp(-_ROOT5 * d)
+        return np.exp(-0.5 * d * d)
+
+    def _dk_over_d(self, d: np.ndarray) -> np.ndarray:
+        """``k'(d) / d`` (finite at 0), so that ``∂k/∂z = k'(d)/d · (z − z_i)/ℓ²``."""
+        if self.kernel == "matern32":
+            return -3.0 * np.exp(-_ROOT3 * d)
+        if self.kernel == "matern52":
+            return -(5.0 / 3.0) * (1.0 + _ROOT5 * d) * np.exp(-_ROOT5 * d)
+        return -np.exp(-0.5 * d * d)
+
+    def weights(self, theta: np.ndarray) -> np.ndarray:
+        """``α_i κ_θ(θ, θ_i)``: the θ-dependent factor of every training point (actual θ)."""
+        tu = self.surrogate.contexts.to_unit(np.asarray(theta, float))
+        d = np.sqrt((((self._T - tu) / self._ls_t) ** 2).sum(-1))
+        return self._alpha * self._k(d)
+
+    def value(self, zu: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``μ_o`` at unit-cube ``z`` rows ``(n, d_z)`` for θ-weights ``w``."""
+        diff = (np.atleast_2d(zu)[:, None, :] - self._Z[None]) / self._ls_z
+        d = np.sqrt((diff * diff).sum(-1))
+        return self._y_mean + self._y_std * (self._c + self._k(d) @ w)
+
+    def value_grad(self, zu: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
+        """``μ_o`` and ``∂μ_o/∂z_unit`` at one unit-cube ``z``."""
+        diff = (zu[None, :] - self._Z) / self._ls_z
+        d = np.sqrt((diff * diff).sum(-1))
+        f = self._y_mean + self._y_std * (self._c + self._k(d) @ w)
+        g = self._y_std * ((self._dk_over_d(d) * w) @ (diff / self._ls_z))
+        return float(f), g
+
+
+class MeanArgmax:
+    """``θ̂ ↦ argmax_z μ_o(z, θ̂)`` per control step (adaptive #2), made tractable honestly.
+
+    ``μ_o`` is evaluated in closed form (:class:`SurrogateMean`). Rule:
+
+    1. the first call of a run solves globally: ``μ_o`` on a dense design of ``z`` (a 41 × 41
+       grid of the unit square when ``d_z ≤ 2``, else 2048 Sobol points) in one vectorized
+       call, then L-BFGS-B (analytic gradient) from the best 3 design points;
+    2. a later call whose ``θ̂`` is within ``tol`` (max-norm, log10 units; default 1e-3) of the
+       ``θ̂`` of the last solve returns the last ``z``. The IRL estimate of the simulated HDV is
+       exact once its window is informative; after that it moves by < 1e-3 (floating-point
+       noise of the least squares) on almost every step, so this rule re-solves 1–3 times a
+       run; ``tol = 0`` re-solves on every change (~0.97 solves per step);
+    3. otherwise it re-solves: L-BFGS-B warm-started from the previous ``z`` and from the best
+       design point (so a jump of ``θ̂`` into another basin is still seen), keeping the better.
+
+    ``μ_o`` models the (possibly warped, standardized) ``sign·J``; both maps are monotone, so
+    its argmax is the argmax of the modelled performance. Tests compare with
+    ``Surrogate.mean_argmax`` (BoTorch, multi-start L-BFGS-B).
+    """
+
+    def __init__(self, surrogate: Any, *, tol: float = 1e-3, seed: int = 0,
+                 maxiter: int = 100) -> None:
+        self.mean = SurrogateMean(surrogate)
+        self.variables = surrogate.variables
         self.tol = float(tol)
         self.maxiter = int(maxiter)
         self.seed = int(seed)
-        self._raw = SobolEngine(surrogate.dz, scramble=True, seed=derive(seed, "a2-raw")).draw(
-            raw, dtype=torch.float64).numpy()
+        dz = surrogate.dz
+        if dz <= 2:
+            axes = np.meshgrid(*[np.linspace(0.0, 1.0, 41)] * dz, indexing="ij")
+            self._design = np.stack([a.ravel() for a in axes], axis=-1)
+        else:
+            from scipy.stats import qmc
+
+            self._design = qmc.Sobol(dz, scramble=True, seed=derive(seed, "a2-design")).random(
+                2048)
         self.reset(0)
 
-    def reset(self, run_seed: int) -> None:
+    def reset(self, run_seed: int = 0) -> None:
         """Forget the previous run (its warm start) and clear the step timings."""
         self._z: np.ndarray | None = None
         self._theta: np.ndarray | None = None
-        self._run_seed = int(run_seed)
         self.step_ms: list[float] = []
         self.solve_ms: list[float] = []
         self.solves = 0
         self.full_solves = 0
 
-    def _mean(self, zu: np.ndarray, tu: np.ndarray, grad: bool) -> Any:
-        import torch
-
-        from ctxcore.models.common import DTYPE
-
-        X = np.hstack([np.atleast_2d(zu), np.broadcast_to(tu, (np.atleast_2d(zu).shape[0],
-                                                               tu.size))])
-        x = torch.tensor(X, dtype=DTYPE, requires_grad=grad)
-        m = self.model.posterior(x).mean[:, 0]
-        if not grad:
-            return m.detach().numpy()
-        m.sum().backward()
-        assert x.grad is not None
-        return float(m.item()), x.grad.numpy()[0, : zu.size]
-
-    def _local(self, theta: np.ndarray) -> np.ndarray:
-        import torch
+    def solve(self, theta: np.ndarray, warm: np.ndarray | None = None) -> np.ndarray:
+        """``argmax_z μ_o(z, θ)`` (actual units): global when ``warm`` is None, else warm."""
         from scipy.optimize import minimize
 
-        from ctxcore.models.common import exact
+        w = self.mean.weights(theta)
+        scores = self.mean.value(self._design, w)
+        if warm is None:
+            order = np.argsort(-scores)[:3]
+            starts = [self._design[i] for i in order]
+        else:
+            starts = [self.variables.to_unit(warm), self._design[int(np.argmax(scores))]]
 
-        var = self.surrogate.variables
-        tu = self.surrogate.contexts.to_unit(theta)
-        assert self._z is not None
-        with exact():
-            with torch.no_grad():
-                scores = self._mean(self._raw, tu, grad=False)
-            starts = [var.to_unit(self._z), self._raw[int(np.argmax(scores))]]
-            best_f, best_z = -math.inf, starts[0]
+        def fun(zu: np.ndarray) -> tuple[float, np.ndarray]:
+            f, g = self.mean.value_grad(zu, w)
+            return -f, -g
 
-            def fun(zu: np.ndarray) -> tuple[float, np.ndarray]:
-                f, g = self._mean(zu, tu, grad=True)
-                return -f, -g
-
-            for s in starts:
-                res = minimize(fun, np.clip(s, 0.0, 1.0), jac=True, method="L-BFGS-B",
-                               bounds=[(0.0, 1.0)] * var.dim,
-                               options={"maxiter": self.maxiter})
-                if -res.fun > best_f:
-                    best_f, best_z = -float(res.fun), np.clip(res.x, 0.0, 1.0)
-        return var.clip(var.from_unit(best_z))
+        best_f, best_z = -math.inf, starts[0]
+        for s0 in starts:
+            res = minimize(fun, np.clip(s0, 0.0, 1.0), jac=True, method="L-BFGS-B",
+                           bounds=[(0.0, 1.0)] * len(s0), options={"maxiter": self.maxiter})
+            if -float(res.fun) > best_f:
+                best_f, best_z = -float(res.fun), np.clip(res.x, 0.0, 1.0)
+        return self.variables.clip(self.variables.from_unit(best_z))
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         theta = np.asarray(theta, float).reshape(-1)
         if self._z is None:
-            self._z = np.asarray(self.surrogate.mean_argmax(
-                theta, seed=derive(self.seed, "a2-full", self._run_seed)), float)
-            self._theta = theta.copy()
+            self._z = self.solve(theta)
             self.full_solves += 1
-            self.solves += 1
             solved = True
         elif self._theta is not None and np.max(np.abs(theta - self._theta)) <= self.tol:
             solved = False
         else:
-            self._z = self._local(theta)
+            self._z = self.solve(theta, warm=self._z)
+            solved = True
+        if solved:
             self._theta = theta.copy()
             self.solves += 1
-            solved = True
         ms = (time.perf_counter() - t0) * 1e3
         self.step_ms.append(ms)
         if solved:
@@ -312,7 +377,7 @@ class EvalSetup:
     params: dict[str, Any]
     policy: dict[str, Any]
     surrogate: dict[str, Any] | None = None
-    argmax_tol: float = 0.02
+    argmax_tol: float = 1e-3
     key: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -351,6 +416,18 @@ def _models(setup: EvalSetup) -> tuple[Policy, MeanArgmax | None]:
     return got
 
 
+def _one_blas_thread() -> Any:
+    """One BLAS thread for a run: its matrices are tiny, and OpenBLAS threads spinning on a busy
+    machine made the adaptive #2 argmax 30× slower (``threadpoolctl`` when installed)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - an optional helper
+        from contextlib import nullcontext
+
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def run_one(setup: EvalSetup, controller: Controller, scenario: Scenario
             ) -> tuple[Trajectory, dict[str, Any]]:
     """One closed-loop run of ``controller`` on ``scenario``: its trajectory and its record."""
@@ -372,10 +449,11 @@ def run_one(setup: EvalSetup, controller: Controller, scenario: Scenario
         z = np.asarray(controller.z, float)
     else:
         raise ValueError(f"unknown controller kind {controller.kind!r}")
-    t0 = time.perf_counter()
-    traj = simulate(params, z, theta, scenario.seed, state0=np.asarray(scenario.state0),
-                    policy=fn)
-    seconds = time.perf_counter() - t0
+    with _one_blas_thread():
+        t0 = time.perf_counter()
+        traj = simulate(params, z, theta, scenario.seed, state0=np.asarray(scenario.state0),
+                        policy=fn)
+        seconds = time.perf_counter() - t0
     m = run_metrics(traj, params)
     x0 = scenario.state0
     rec: dict[str, Any] = {

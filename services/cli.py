@@ -129,8 +129,9 @@ def evaluate(
     controllers: str = typer.Option(None, "--controllers",
                                     help="comma-separated subset, e.g. adaptive1,fixed_time"),
     figures: bool = typer.Option(True, "--figures/--no-figures", help="heat maps, trajectories"),
-    argmax_tol: float = typer.Option(0.02, "--argmax-tol", min=0.0,
-                                     help="adaptive #2 re-solves when θ̂ moved more (log10)"),
+    argmax_tol: float = typer.Option(1e-3, "--argmax-tol", min=0.0,
+                                     help="adaptive #2 reuses z while θ̂ moved at most this "
+                                     "(log10; 0: re-solve on any change of θ̂)"),
 ) -> None:
     """Table II of the paper: adapted and fixed MPCs on one list of randomized scenarios.
 

@@ -2,7 +2,8 @@
 
 The database is a SQLite file ``DIR/ctx.db``; batches run in a local process pool. Ctrl-C pauses
 the study (batches already stored are kept) and the same command resumes it. At the end the
-directory holds ``policy.json`` (the artifact), ``policy.png`` and ``summary.json``.
+directory holds ``policy.json`` (the artifact), ``surrogate.json`` (the final surrogate, for
+``ctx evaluate``'s adaptive #2), ``policy.png`` and ``summary.json``.
 """
 
 from __future__ import annotations
@@ -109,8 +110,8 @@ class EmbeddedRun:
                 return 1
             self._write_outputs()
             self._print_policy()
-            self.console.print(f"[green]done[/]: wrote policy.json, policy.png and summary.json "
-                               f"to {self.out}")
+            self.console.print("[green]done[/]: wrote policy.json, surrogate.json, policy.png "
+                               f"and summary.json to {self.out}")
             return 0
         finally:
             self.engine.close()
@@ -155,6 +156,19 @@ class EmbeddedRun:
             table.add_row(*cells)
         self.console.print(table)
 
+    def _write_surrogate(self) -> None:
+        """``surrogate.json``: the final ``Surrogate.to_dict()`` (adaptive #2 of ``ctx evaluate``),
+        rebuilt from the stored evaluations and the last checkpoint without refitting."""
+        from services.evaluate import study_surrogate
+
+        try:
+            surrogate = study_surrogate(self.engine.store, self.study_id, self.spec)
+        except Exception as exc:  # never lose the other outputs over it
+            self.console.print(f"[yellow]surrogate.json not written[/]: {exc}")
+            return
+        if surrogate is not None:
+            (self.out / "surrogate.json").write_text(json.dumps(surrogate))
+
     def _write_outputs(self) -> None:
         store, service = self.engine.store, self.engine.service
         st = service.get(self.study_id)
@@ -162,6 +176,7 @@ class EmbeddedRun:
         if row is not None:
             (self.out / "policy.json").write_text(json.dumps(row.artifact))
             policy_png(Policy(row.artifact), self.out / "policy.png")
+        self._write_surrogate()
         evals = service.evaluations(self.study_id, limit=1000, offset=0)
         done = [e for e in evals.data if e.value is not None]
         best = max(done, key=lambda e: self.spec.sign * e.value) if done else None  # type: ignore[operator]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -130,7 +131,7 @@ def _digest(obj: Any) -> str:
 def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed: int,
              batch_size: int = 2, max_new_runs: int | None = None,
              controllers: list[str] | None = None, figures: bool = True,
-             argmax_tol: float = 0.02, console: Console | None = None) -> int:
+             argmax_tol: float = 1e-3, console: Console | None = None) -> int:
     """Run (or resume) the evaluation and write the report; returns the exit code."""
     from ctxcore.executors import make_executor
 
@@ -158,11 +159,13 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
             "policy_digest": _digest(inputs.policy),
             "surrogate_digest": _digest(inputs.surrogate) if inputs.surrogate else None,
             "params": params, "controllers": [c.name for c in rows],
-            "argmax_rule": f"global multi-start at a run's first step; reuse while |Δθ̂|∞ ≤ "
-                           f"{argmax_tol}; else L-BFGS-B from the previous z and from the best "
-                           "of 32 Sobol z, the better kept"}
+            "argmax_rule": f"closed-form μ_o; a run's first step: 41×41 grid of z then L-BFGS-B "
+                           f"from the best 3; later: reuse while |Δθ̂|∞ ≤ {argmax_tol}, else "
+                           "L-BFGS-B from the previous z and from the best grid point"}
     console.print(f"{runs} scenarios, seed {seed}, hash [bold]{meta['scenario_hash']}[/]; "
                   f"controllers: {', '.join(c.name for c in rows)}")
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")  # read by the spawned workers: tiny matrices per run
     executor = make_executor(workers)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn())
