@@ -3,8 +3,9 @@
 One uvicorn server (SQLite, batches in the orchestrator thread, a write token) runs two studies:
 ``done`` (2-D ``synthetic.nonsmooth``, small, completes: heat maps, try-it, screenshots) and
 ``long`` (many inner iterations: still running when the test presses pause). Chromium is
-Debian's ``/usr/bin/chromium`` driven by Playwright; under ``CI=true`` a missing browser or
-Playwright FAILS the browser tests, elsewhere they are skipped.
+Debian's ``/usr/bin/chromium`` (``CTX_TEST_CHROMIUM`` names another) driven by Playwright, never
+a browser Playwright downloads; under ``CI=true`` a missing browser or Playwright FAILS the
+browser tests, elsewhere they are skipped. Screenshots go to ``docs/screenshots/``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from services.api.dashboard import STATIC_DIR
 from services.api.main import create_app
 from services.api.settings import Settings
 
-CHROMIUM = "/usr/bin/chromium"
+CHROMIUM = os.environ.get("CTX_TEST_CHROMIUM", "/usr/bin/chromium")  # Debian's chromium
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync"]
