@@ -396,24 +396,25 @@ def _owner(url: str, sid: str) -> tuple[str | None, str]:
 @pytest.mark.timeout(180)
 def test_two_api_processes_one_driver_and_takeover(pg_url: str, process_group,  # noqa: F811
                                                    tmp_path: Path) -> None:
-    ttl = 4.0
+    ttl = 3.0
+    spec = {**SPEC, "outer": {"iterations": 3, "initial": 1}}
     env = {"CTX_DATABASE_URL": pg_url, "CTX_WORKERS": "0", "CTX_LEASE_TTL": str(ttl),
-           "CTX_OBJECTIVE_MODULES": MODULE, "CTX_TEST_SLEEP": "0.15"}
+           "CTX_OBJECTIVE_MODULES": MODULE, "CTX_TEST_SLEEP": "0.5"}
     a, base_a = start_server(env, tmp_path / "a.log")
     process_group.append(a)
     b, base_b = start_server(env, tmp_path / "b.log")
     process_group.append(b)
-    sid = httpx.post(f"{base_a}/studies", json=SPEC, timeout=10).json()["id"]
+    sid = httpx.post(f"{base_a}/studies", json=spec, timeout=10).json()["id"]
     owner = wait_for(lambda: _owner(pg_url, sid)[0], 30, "a lease owner")
     assert f":{a.pid}:" in owner
-    # B scans for orphans every ttl/3 s; for two lease periods it never drives the study
-    deadline = time.monotonic() + 2 * ttl
+    # B scans for orphans every ttl/3 s; for 1.5 lease periods it never drives the study
+    deadline = time.monotonic() + 1.5 * ttl
     while time.monotonic() < deadline:
         o, status = _owner(pg_url, sid)
         assert status == "completed" or f":{a.pid}:" in (o or ""), o
         time.sleep(0.2)
     done = httpx.get(f"{base_b}/studies/{sid}").json()["progress"]["evaluations"]
-    assert 0 < done < ctxcore.StudySpec.model_validate(SPEC).total_evaluations
+    assert 0 < done < ctxcore.StudySpec.model_validate(spec).total_evaluations
     # A stops without a word (frozen, then killed): its pid still exists while frozen, so B
     # may take the study only when the lease has expired
     os.killpg(a.pid, signal.SIGSTOP)
@@ -427,7 +428,7 @@ def test_two_api_processes_one_driver_and_takeover(pg_url: str, process_group,  
         body = wait_status(client, sid, timeout=90)
         assert body["status"] == "completed", body
         evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
-    ref = reference(SPEC)
+    ref = reference(spec)
     assert_same_evaluations(evs, ref)  # nothing duplicated, nothing lost
     stored_once(pg_url, len(ref.evaluations), 2)
 

@@ -47,7 +47,16 @@ class Engine:
 
 def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
                  scan_orphans: bool = True) -> Engine:
-    """Upgrade the schema, build store, executor, orchestrator and service, and start them."""
+    """Upgrade the schema, build store, executor, orchestrator and service, and start them.
+
+    Sets torch's default dtype to float64 for this process: the orchestrator's models run in
+    double (as the test suite does), and torch's ``SobolEngine`` rounds its first scrambled
+    point in the *default* dtype, so a process left at float32 would ask for contexts that
+    differ in the 8th digit from every other process (DESIGN.md §6).
+    """
+    import torch
+
+    torch.set_default_dtype(torch.float64)
     if migrate:
         upgrade(settings.database_url)
     db = Database(settings.database_url)
