@@ -844,9 +844,11 @@ def policy_heatmaps(policies: Sequence[tuple[str, Policy]], path: Path,
     return path
 
 
-STYLE_TARGETS = {"cautious (ω21, ω22 high-low)": (1.5, -1.5),
-                 "aggressive (ω22 high)": (-1.5, 1.5),
-                 "smooth and fast": (1.5, 1.5), "indifferent (both low)": (-1.5, -1.5)}
+#: Four HDV styles, θ = log10 [ω21 (input effort), ω22 (tracking v_ref)], by box corner.
+STYLE_TARGETS = {"gentle (smooth inputs, speed no priority)": (1.5, -1.5),
+                 "aggressive (hard inputs to hold v_ref)": (-1.5, 1.5),
+                 "smooth and speed-keen": (1.5, 1.5),
+                 "distance-driven (the log-distance term dominates)": (-1.5, -1.5)}
 
 
 def pick_styles(scenarios: Sequence[Scenario]) -> list[tuple[str, Scenario]]:
