@@ -180,6 +180,12 @@ def _screenshot(pg, name: str) -> None:
 def test_pause_resume_cancel_from_the_study_page(server: Server, page) -> None:
     sid = server.long_id
     server.wait(sid, ("running",), timeout=30)
+    # the studies page, left open in its own window (a background tab's timers are throttled)
+    window = page.context.browser.new_context(viewport=VIEWPORT)
+    studies = window.new_page()
+    studies.goto(server.url + "/")
+    row = f'#studies tbody tr[data-id="{sid}"]'
+    studies.wait_for_selector(f'{row} .badge[data-status="running"]')
     page.goto(f"{server.url}/ui/studies/{sid}")
     page.wait_for_selector('#status .badge[data-status="running"]')
     assert page.locator("#pause").is_enabled() and page.locator("#resume").is_disabled()
@@ -197,6 +203,8 @@ def test_pause_resume_cancel_from_the_study_page(server: Server, page) -> None:
     page.wait_for_selector('#status .badge[data-status="paused"]')
     assert server.status_in_db(sid) == "paused"
     assert page.locator("#resume").is_enabled() and page.locator("#pause").is_disabled()
+    studies.wait_for_selector(f'{row} .badge[data-status="paused"]', timeout=20_000)
+    window.close()
 
     # resume: the stored token is reused; the page follows the study back to running
     page.click("#resume")
