@@ -163,6 +163,7 @@ class ValidationErrorPublic(BaseModel):
 
 #: Documented error answers, shared by the routers (OpenAPI ``responses``).
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorPublic, "description": "the body is not parseable (e.g. not UTF-8 JSON)"},
     404: {"model": ErrorPublic, "description": "unknown study (or policy version)"},
     413: {"model": ErrorPublic, "description": "request body over CTX_MAX_BODY_BYTES"},
     422: {"model": ValidationErrorPublic, "description": "a field is invalid; errors name it"},

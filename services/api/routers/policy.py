@@ -11,7 +11,7 @@ from services.api.deps import PolicyAuth, ServiceDep
 
 router = APIRouter(tags=["policy"], responses=schemas.ERROR_RESPONSES)
 
-Version = Annotated[int | None, Query(ge=0, description="pin a policy version")]
+Version = Annotated[int | None, Query(ge=0, le=2**31 - 1, description="pin a policy version")]
 
 
 @router.get("/studies/{study_id}/policy", response_model=dict[str, Any],
@@ -25,7 +25,8 @@ def get_policy_artifact(study_id: str, service: ServiceDep, version: Version = N
 @router.get("/policy/{study_id}", response_model=schemas.PolicyAnswer, dependencies=[PolicyAuth],
              responses=schemas.POLICY_RESPONSES)
 async def get_policy(study_id: str, service: ServiceDep,
-                     context: Annotated[str, Query(description="comma-separated values")],
+                     context: Annotated[str, Query(min_length=1, max_length=10_000,
+                                                   description="comma-separated values")],
                      version: Version = None) -> schemas.PolicyAnswer:
     """Adapted parameters for one context, ``?context=a,b`` in the spec's context order."""
     return service.predict_one(study_id, context, version)

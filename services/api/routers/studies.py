@@ -13,7 +13,7 @@ from services.api.deps import ContextDep, ServiceDep, WriteAuth
 router = APIRouter(prefix="/studies", tags=["studies"], responses=schemas.ERROR_RESPONSES)
 
 Limit = Annotated[int, Query(ge=1, le=1000)]
-Offset = Annotated[int, Query(ge=0)]
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.StudyCreated,

@@ -1,0 +1,59 @@
+"""Schemathesis against the OpenAPI document of a real ``ctx serve`` on 127.0.0.1.
+
+Every operation, schemathesis' default checks (no 5xx, documented status codes, responses that
+match their schema, content types, rejection of schema-invalid data, ...), a bounded number of
+examples and a fixed seed. Two checks are left out, for reasons the OpenAPI document cannot
+express (docs/reliability.md): ``positive_data_acceptance`` (a spec valid by the JSON schema
+can still be refused: ``low < high``, a registered objective name, ``initial <= iterations``)
+and ``allow_header_conformance`` (Starlette's 405 lists only the first route's methods for a path
+served by two routes). The dashboard's routes belong to another module and are excluded here.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from service_fixtures import CTX, free_port, process_group, start_process  # noqa: F401
+
+SCHEMATHESIS = str(Path(sys.executable).with_name("schemathesis"))
+MAX_EXAMPLES = 25
+
+
+@pytest.mark.timeout(240)
+def test_openapi_fuzzing_finds_nothing(tmp_path: Path, process_group) -> None:  # noqa: F811
+    if not Path(SCHEMATHESIS).exists():
+        pytest.fail("schemathesis is not installed (pip install -e '.[dev]')")
+    port = free_port()
+    env = {"CTX_DATABASE_URL": f"sqlite:///{tmp_path / 'fuzz.db'}", "CTX_WORKERS": "0",
+           "CTX_RESUME_ON_START": "false"}
+    process_group.append(start_process([CTX, "serve", "--port", str(port), "--log-level",
+                                        "warning"], env, tmp_path / "serve.log"))
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()[-3000:]
+        time.sleep(0.3)
+    out = subprocess.run(
+        [SCHEMATHESIS, "run", f"{base}/openapi.json", "--max-examples", str(MAX_EXAMPLES),
+         "--seed", "20240601", "--workers", "1",
+         "--exclude-checks", "positive_data_acceptance,allow_header_conformance",
+         "--exclude-tag", "dashboard", "--no-color"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=200)
+    report = out.stdout + out.stderr
+    assert out.returncode == 0, report[-6000:]
+    cases = re.search(r"(\d+) generated", report)
+    assert cases and int(cases.group(1)) > 100, report[-3000:]
+    print(f"schemathesis: {cases.group(0)} test cases")  # figure for docs/reliability.md
+    serve_log = (tmp_path / "serve.log").read_text()
+    assert "Traceback" not in serve_log, serve_log[-3000:]
