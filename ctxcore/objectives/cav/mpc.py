@@ -22,6 +22,11 @@ default. Measured alternatives, rejected: a sparse formulation keeping the state
 iterations), a limited-memory Hessian (10x slower, with fallbacks), and ``sqpmethod`` with
 ``qrqp`` (seconds per solve on this non-convex problem).
 
+**Fast path.** Warm steps first try the compiled SQP solver of ``fast.py`` (same NLP, accepted
+only at a KKT point within ``KKT_TOL`` that passes the feasibility check below); otherwise the
+IPOPT path above runs unchanged. Cold starts always use IPOPT. ``CavMPC(fast=False)`` or
+``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
+
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
 ``r² − d_k² ≤ s``, ``s ≥ 0``, with the penalty ``1e4 s² + 1e4 s`` added — and counted as a
@@ -37,6 +42,14 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+
+from ctxcore.objectives.cav.fast import (
+    KKT_TOL,
+    fast_enabled,
+    fast_solver,
+    kkt_function,
+    kkt_residual,
+)
 
 SLACK_PENALTY = 1e4
 FEAS_TOL = 1e-6
@@ -56,9 +69,9 @@ _IPOPT_COMMON: dict[str, Any] = {
 }
 
 
-def _build(horizon: int, dt: float, v_ref: float, eps: float, r: float,
-           slack: bool, warm: bool) -> Any:
-    """The condensed NLP of eq. (14) (or its slack version) as a CasADi IPOPT solver."""
+def _nlp(horizon: int, dt: float, v_ref: float, eps: float, r: float,
+         slack: bool) -> dict[str, Any]:
+    """The condensed NLP of eq. (14) (or its slack version) as a CasADi ``SX`` dict."""
     h = horizon
     a1 = ca.SX.sym("a1", h)
     a2 = ca.SX.sym("a2", h)
@@ -82,7 +95,13 @@ def _build(horizon: int, dt: float, v_ref: float, eps: float, r: float,
     if slack:
         x = ca.vertcat(x, s)
         cost += SLACK_PENALTY * s * s + SLACK_PENALTY * s
-    nlp = {"x": x, "p": par, "f": cost, "g": ca.vertcat(*g_speed, *g_safe)}
+    return {"x": x, "p": par, "f": cost, "g": ca.vertcat(*g_speed, *g_safe)}
+
+
+def _build(horizon: int, dt: float, v_ref: float, eps: float, r: float,
+           slack: bool, warm: bool) -> Any:
+    """The condensed NLP of eq. (14) (or its slack version) as a CasADi IPOPT solver."""
+    nlp = _nlp(horizon, dt, v_ref, eps, r, slack)
     opts = dict(_IPOPT_COMMON)
     if warm:
         opts.update({
@@ -97,7 +116,8 @@ def _build(horizon: int, dt: float, v_ref: float, eps: float, r: float,
 
 
 def get_solvers(horizon: int, dt: float, v_ref: float, eps: float, r: float) -> dict[str, Any]:
-    """The cached solvers (``cold``, ``warm``, ``slack``) for these constants, built once."""
+    """The cached solvers (``cold``, ``warm``, ``slack``; ``fast`` and its ``kkt`` check unless
+    ``CTX_CAV_FAST=0``, see ``fast.py``) for these constants, built once per process."""
     key = (horizon, float(dt), float(v_ref), float(eps), float(r))
     entry = _SOLVERS.get(key)
     if entry is None:
@@ -106,6 +126,10 @@ def get_solvers(horizon: int, dt: float, v_ref: float, eps: float, r: float) -> 
             "warm": _build(horizon, dt, v_ref, eps, r, slack=False, warm=True),
             "slack": _build(horizon, dt, v_ref, eps, r, slack=True, warm=False),
         }
+        if fast_enabled():
+            nlp = _nlp(horizon, dt, v_ref, eps, r, slack=False)
+            entry["fast"], entry["fast_kind"] = fast_solver(nlp)
+            entry["kkt"] = kkt_function(nlp)
         _SOLVERS[key] = entry
     return entry
 
@@ -145,17 +169,28 @@ class CavMPC:
     eps: float = 1e-6
     v_ref: float = 0.5
     w12: float = 1.0
+    fast: bool | None = None  # SQP warm steps (``fast.py``); None: on unless CTX_CAV_FAST=0
+    fast_steps: int = field(default=0, repr=False)  # steps solved by the SQP path
     _x: np.ndarray | None = field(default=None, repr=False)
     _lam_x: np.ndarray | None = field(default=None, repr=False)
     _lam_g: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if self.fast is None:
+            self.fast = fast_enabled()
         self._solvers = get_solvers(self.horizon, self.dt, self.v_ref, self.eps, self.r)
         h = self.horizon
         self._lbx = np.full(2 * h, self.u_min)
         self._ubx = np.full(2 * h, self.u_max)
         self._lbg = np.concatenate([np.full(h, self.v_min), np.full(h, -np.inf)])
         self._ubg = np.concatenate([np.full(h, self.v_max), np.zeros(h)])
+        self._bounds_dm = [ca.DM(b) for b in (self._lbx, self._ubx, self._lbg, self._ubg)]
+        # condensed dynamics (dynamics.rollout): p_k = p0 + k dt v0 + C a, v_k = v0 + dt L a
+        k = np.arange(1, h + 1)[:, None]
+        j = np.arange(h)[None, :]
+        self._cp = self.dt * self.dt * np.where(j < k, k - j - 0.5, 0.0)
+        self._cv = self.dt * (j < k).astype(float)
+        self._kdt = self.dt * np.arange(h + 1)
 
     def reset(self) -> None:
         """Forget the warm start (a new run, or a different HDV to consider)."""
@@ -177,12 +212,11 @@ class CavMPC:
         p2 = np.empty(h + 1)
         v2 = np.empty(h + 1)
         p1[0], v1[0], p2[0], v2[0] = state
-        dt = self.dt
-        for k in range(h):
-            p1[k + 1] = p1[k] + dt * v1[k] + 0.5 * dt * dt * x[k]
-            v1[k + 1] = v1[k] + dt * x[k]
-            p2[k + 1] = p2[k] + dt * v2[k] + 0.5 * dt * dt * x[h + k]
-            v2[k + 1] = v2[k] + dt * x[h + k]
+        a1, a2 = x[:h], x[h:2 * h]
+        p1[1:] = state[0] + self._kdt[1:] * state[1] + self._cp @ a1
+        v1[1:] = state[1] + self._cv @ a1
+        p2[1:] = state[2] + self._kdt[1:] * state[3] + self._cp @ a2
+        v2[1:] = state[3] + self._cv @ a2
         return p1, v1, p2, v2
 
     def violation(self, x: np.ndarray, state: np.ndarray) -> float:
@@ -218,9 +252,17 @@ class CavMPC:
                     "lbg": self._lbg, "ubg": self._ubg}
             solver = self._solvers["cold"]
         mode = "hard"
-        status, x, lam_x, lam_g, iters = self._call(solver, args)
-        ok = x is not None and status in _OK \
-            and self.violation(x, state) <= FEAS_TOL
+        ok = False
+        iters = 0
+        if warm and self.fast and "fast" in self._solvers:
+            ok, x, lam_x, lam_g = self._try_fast(args, state)
+            if ok:
+                status = "fast"
+                self.fast_steps += 1
+        if not ok:
+            status, x, lam_x, lam_g, iters = self._call(solver, args)
+            ok = x is not None and status in _OK \
+                and self.violation(x, state) <= FEAS_TOL
         if not ok and warm:  # a poor warm start: retry cold before softening the problem
             args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
                     "lbg": self._lbg, "ubg": self._ubg}
@@ -249,6 +291,28 @@ class CavMPC:
         p1, v1, p2, v2 = self._predict(x, state)
         return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
                            iters)
+
+    def _try_fast(self, args: dict[str, Any], state: np.ndarray
+                  ) -> tuple[bool, Any, Any, Any]:
+        """The SQP warm solve of ``fast.py``, accepted only if feasible and KKT to tolerance."""
+        lbx, ubx, lbg, ubg = self._bounds_dm
+        try:  # positional DMs: a dict of numpy arrays costs more than the solve itself
+            out = self._solvers["fast"].call([
+                ca.DM(args["x0"]), ca.DM(args["p"]), lbx, ubx, lbg, ubg,
+                ca.DM(args["lam_x0"]), ca.DM(args["lam_g0"])])
+            x = out[0].full().ravel()
+            lam_x = out[3].full().ravel()
+            lam_g = out[4].full().ravel()
+        except Exception:  # noqa: BLE001 - the IPOPT path takes over
+            return False, None, None, None
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(lam_x))
+                and np.all(np.isfinite(lam_g))):
+            return False, None, None, None
+        if self.violation(x, state) > FEAS_TOL:
+            return False, None, None, None
+        res = kkt_residual(self._solvers["kkt"], x, args["p"], lam_x, lam_g, self._lbx,
+                           self._ubx, self._lbg, self._ubg)
+        return res <= KKT_TOL, x, lam_x, lam_g
 
     def _default(self, state: np.ndarray) -> np.ndarray:
         """Safe default inputs: the CAV brakes at ``u_min`` (speed kept ≥ v_min), HDV coasts."""

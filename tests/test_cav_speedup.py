@@ -1,0 +1,91 @@
+"""The fast MPC path (compiled SQP, ``fast.py``) gives the plain IPOPT path's inputs and metrics."""
+
+import numpy as np
+import pytest
+
+from ctxcore.objectives.cav import CavParams, run_metrics, simulate
+from ctxcore.objectives.cav import fast as fastmod
+from ctxcore.objectives.cav.hdv import hdv_action
+from ctxcore.objectives.cav.mpc import CavMPC, get_solvers
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _build_cache(tmp_path_factory):
+    """Build the compiled solver once per session in a temporary cache directory."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CTX_CACHE_DIR", str(tmp_path_factory.mktemp("ctx-cache")))
+    mp.setenv("CTX_CAV_FAST", "1")
+    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
+    yield entry
+    mp.undo()
+
+
+def test_fast_solver_is_available(_build_cache):
+    assert "fast" in _build_cache
+    assert _build_cache["fast_kind"] in ("compiled", "sqp")
+
+
+def test_same_inputs_on_closed_loop_states():
+    rng = np.random.default_rng(7)
+    compared = fast_steps = 0
+    for _ in range(6):
+        fast, plain = CavMPC(fast=True), CavMPC(fast=False)
+        p1, p2 = rng.uniform(-2.0, -1.5, 2)
+        v1, v2 = rng.uniform(0.2, 0.5, 2)
+        w1, w2 = 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+        for _ in range(40):
+            sf = fast.solve([p1, v1, p2, v2], w1, w2)
+            sp = plain.solve([p1, v1, p2, v2], w1, w2)
+            assert sf.mode == sp.mode
+            assert abs(sf.u - sp.u) <= 1e-4
+            compared += 1
+            a2 = hdv_action(p2, v2, p1, v1, *w2)
+            a1 = sp.u
+            p1, v1 = p1 + 0.2 * v1 + 0.02 * a1, v1 + 0.2 * a1
+            p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
+            if p1 >= 1.0:
+                break
+        assert plain.fast_steps == 0
+        fast_steps += fast.fast_steps
+    assert compared >= 100 and fast_steps >= compared // 2  # the fast path did most steps
+
+
+def test_same_metrics_on_seeded_runs(monkeypatch):
+    params = CavParams()
+    rng = np.random.default_rng(0)
+    for seed in range(10):
+        z, theta = rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2)
+        monkeypatch.setenv("CTX_CAV_FAST", "1")
+        mf = run_metrics(simulate(params, z, theta, seed), params)
+        monkeypatch.setenv("CTX_CAV_FAST", "0")
+        mp = run_metrics(simulate(params, z, theta, seed), params)
+        for key in ("travel_time", "accel_integral"):
+            assert mf[key] == pytest.approx(mp[key], rel=1e-3)
+        assert mf["safe"] == mp["safe"]
+        assert abs(mf["g_coll"] - mp["g_coll"]) <= 1e-4
+
+
+def test_kkt_check_rejects_a_wrong_point():
+    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
+    m = CavMPC(fast=False)
+    state = [-1.8, 0.3, -1.7, 0.4]
+    m.solve(state, [1.0, 1.0], [1.0, 1.0])
+    par = np.r_[state, 1.0, 1.0, 1.0, 1.0, 1.0]
+    res = fastmod.kkt_residual(entry["kkt"], m._x, par, m._lam_x, m._lam_g, m._lbx, m._ubx,
+                               m._lbg, m._ubg)
+    assert res <= fastmod.KKT_TOL
+    bad = fastmod.kkt_residual(entry["kkt"], m._x + 0.05, par, m._lam_x, m._lam_g, m._lbx,
+                               m._ubx, m._lbg, m._ubg)
+    assert bad > fastmod.KKT_TOL
+
+
+def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
+    monkeypatch.setattr(fastmod, "CFLAGS", ["-O2", "-fPIC", "-shared", "--no-such-flag"])
+    monkeypatch.setattr(fastmod, "_WARNED", set())
+    monkeypatch.setenv("CTX_CACHE_DIR", str(tmp_path))
+    from ctxcore.objectives.cav.mpc import _nlp
+    nlp = _nlp(3, 0.2, 0.5, 1e-6, 0.2, slack=False)
+    with pytest.warns(RuntimeWarning, match="uncompiled"):
+        solver, kind = fastmod.fast_solver(nlp)
+    assert kind == "sqp"
+    assert not list(tmp_path.rglob("*.so"))
