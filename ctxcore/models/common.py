@@ -105,3 +105,41 @@ def _project_onto_constraints(model: torch.nn.Module) -> None:
             if constraint is not None and not constraint.enforced:
                 param.clamp_(min=float(constraint.lower_bound.min()),
                              max=float(constraint.upper_bound.max()))
+
+
+class HyperparameterBacked:
+    """Data plus JSON-able hyperparameters, the torch model rebuilt from them when needed.
+
+    Queries always use a model rebuilt from the stored params, exactly as a resumed study does,
+    so an uninterrupted and a resumed study compute the same numbers. Subclasses define
+    :meth:`_build` (construct from data, load ``params`` when set) and may override
+    :meth:`_train`.
+    """
+
+    params: Params | None = None
+    _model: Any = None
+
+    def _build(self, init_seed: int | None = None) -> Any:
+        raise NotImplementedError
+
+    def _train(self, model: Any, seed: int) -> None:
+        fit_exact(model, seed)
+
+    def fit(self, seed: int) -> Params:
+        """Refit, warm-started from the previous params when there are some; returns them."""
+        model = self._build(init_seed=seed)
+        self._train(model, seed)
+        self.params = get_params(model)
+        self._model = None
+        return self.params
+
+    def load(self, params: Params | None) -> None:
+        """Adopt stored hyperparameters without fitting (resuming a study)."""
+        self.params = params
+        self._model = None
+
+    @property
+    def model(self) -> Any:
+        if self._model is None:
+            self._model = self._build()
+        return self._model

@@ -32,11 +32,11 @@ from torch import Tensor
 from ctxcore.errors import NotFittedError
 from ctxcore.models.common import (
     DTYPE,
+    HyperparameterBacked,
     Params,
     exact,
     fit_adam,
     fit_exact,
-    get_params,
     set_params,
 )
 from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
@@ -97,7 +97,7 @@ class PosteriorTrace(AcquisitionFunction):
         return joint_covariance(self.model, X).diagonal(dim1=-2, dim2=-1).sum(-1)
 
 
-class SolutionModel:
+class SolutionModel(HyperparameterBacked):
     """Data ``(θ_j, z*_j)`` of the outer loop and the GP fitted to them."""
 
     def __init__(self, contexts: Box, variables: Box, *, kernel: str = "matern32",
@@ -160,27 +160,11 @@ class SolutionModel:
         model.eval()
         return model
 
-    def fit(self, seed: int) -> Params:
-        """Refit (warm-started from the previous fit when there is one); returns the params."""
-        model = self._build(init_seed=seed)
+    def _train(self, model: Model, seed: int) -> None:
         if self.kernel == "dkl":
             fit_adam(model, seed, steps=self.dkl_steps, lr=self.dkl_lr)
         else:
             fit_exact(model, seed)
-        self.params = get_params(model)
-        # Queries use a model rebuilt from the stored params, exactly as a resumed study does.
-        self._model = None
-        return self.params
-
-    def load(self, params: Params | None) -> None:
-        self.params = params
-        self._model = None
-
-    @property
-    def model(self) -> Model:
-        if self._model is None:
-            self._model = self._build()
-        return self._model
 
     # -- queries ---------------------------------------------------------------------------
     def posterior(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -18,7 +18,7 @@ from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
 
 from ctxcore.errors import NotFittedError
-from ctxcore.models.common import DTYPE, Params, exact, fit_exact, get_params, set_params
+from ctxcore.models.common import DTYPE, HyperparameterBacked, Params, exact, set_params
 from ctxcore.models.kernels import product_kernel
 from ctxcore.seeding import torch_seed
 from ctxcore.space import Box
@@ -44,7 +44,7 @@ class AcqOptions:
     raw_samples: int = 256
 
 
-class Surrogate:
+class Surrogate(HyperparameterBacked):
     """Data and model of ``GP_o``, with a cap on its data and a replacement rule (Remark 1).
 
     Replacement rules when ``max_points`` is reached:
@@ -106,7 +106,7 @@ class Surrogate:
         return min(idxs, key=lambda i: (self.y[i], i))  # worst value, then oldest
 
     # -- model -----------------------------------------------------------------------------
-    def _build(self) -> SingleTaskGP:
+    def _build(self, init_seed: int | None = None) -> SingleTaskGP:
         if self.n == 0:
             raise NotFittedError("the surrogate has no data yet")
         X = torch.tensor(np.array(self.X), dtype=DTYPE)
@@ -119,26 +119,6 @@ class Surrogate:
             set_params(model, self.params)
         model.eval()
         return model
-
-    def fit(self, seed: int) -> Params:
-        """Refit the hyperparameters, warm-started from the previous fit; returns them."""
-        model = self._build()
-        fit_exact(model, seed)
-        self.params = get_params(model)
-        # Queries use a model rebuilt from the stored params, exactly as a resumed study does.
-        self._model = None
-        return self.params
-
-    def load(self, params: Params | None) -> None:
-        """Adopt stored hyperparameters without fitting (resuming a study)."""
-        self.params = params
-        self._model = None
-
-    @property
-    def model(self) -> SingleTaskGP:
-        if self._model is None:
-            self._model = self._build()
-        return self._model
 
     # -- queries ---------------------------------------------------------------------------
     def _argmax_at(self, acq: Any, theta: np.ndarray, seed: int, opts: AcqOptions) -> np.ndarray:
