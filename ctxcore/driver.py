@@ -24,14 +24,12 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
-from torch.quasirandom import SobolEngine
 
 from ctxcore.errors import StudyStateError
 from ctxcore.models.solution import SolutionModel
 from ctxcore.models.surrogate import Surrogate
 from ctxcore.policy import Policy, export_solution_model
-from ctxcore.seeding import derive
+from ctxcore.seeding import derive, sobol
 from ctxcore.spec import StudySpec
 
 CHECKPOINT_FORMAT = 1
@@ -114,13 +112,10 @@ class StudyDriver:
         self._pending: Request | None = None
         seed = spec.seed
         # Sobol sequences of the whole study, drawn once from derived seeds.
-        self._sobol_ctx = SobolEngine(self.contexts.dim, scramble=True,
-                                      seed=derive(seed, "sobol-context")).draw(
-            spec.outer.initial, dtype=torch.float64).numpy()
+        self._sobol_ctx = sobol(self.contexts.dim, spec.outer.initial,
+                                derive(seed, "sobol-context"))
         n_z = spec.inner.initial + spec.inner.iterations  # spare points for failed evaluations
-        self._sobol_z = SobolEngine(self.variables.dim, scramble=True,
-                                    seed=derive(seed, "sobol-variables")).draw(
-            n_z, dtype=torch.float64).numpy()
+        self._sobol_z = sobol(self.variables.dim, n_z, derive(seed, "sobol-variables"))
         self._sobol_used = 0
         self._fitting = True  # False while restoring from a checkpoint
         if spec.objective.seeds == "common":

@@ -521,6 +521,21 @@ class RunTask:
         _, rec = run_one(self.setup, self.controller, self.setup.scenario(int(seed)))
         return _flatten(rec)
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (a Celery task's arguments)."""
+        return {"setup": asdict(self.setup), "controller": asdict(self.controller)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RunTask:
+        c = dict(d["controller"])
+        if c.get("z") is not None:
+            c["z"] = tuple(float(v) for v in c["z"])
+        return cls(EvalSetup(**d["setup"]), Controller(**c))
+
+    def run_many(self, indices: Sequence[int]) -> list[dict[str, float]]:
+        """The flat records of scenarios ``indices``, in order (one worker task)."""
+        return [self(np.zeros(0), np.zeros(0), int(i)) for i in indices]
+
 
 # -- storage --------------------------------------------------------------------------------
 def read_runs(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
@@ -678,6 +693,11 @@ def render_table(table: Mapping[str, Any], *, meta: Mapping[str, Any] | None = N
 
 
 # -- the evaluation loop --------------------------------------------------------------------
+class LostRuns(RuntimeError):
+    """An executor lost a batch of runs through no fault of theirs (a worker died); the batch
+    is submitted again (at most 3 attempts)."""
+
+
 @dataclass
 class Progress:
     """What :func:`run_evaluation` reports after each stored batch."""
@@ -741,6 +761,7 @@ def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, 
     tasks = {c.name: RunTask(setup, c) for c in controllers}
     queue = list(reversed(todo))
     pending: dict[futures.Future[Any], tuple[Controller, list[int]]] = {}
+    lost: dict[tuple[str, int], int] = {}
 
     def submit(c: Controller, idx: list[int]) -> None:
         z = list(c.z) if c.z is not None else [0.0, 0.0]
@@ -758,7 +779,10 @@ def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, 
                     c, idx = pending.pop(fut)
                     try:
                         results = fut.result()
-                    except BrokenProcessPool:  # a dead worker: the pool rebuilds on submit
+                    except (BrokenProcessPool, LostRuns):  # a dead worker: run them again
+                        lost[(c.name, idx[0])] = lost.get((c.name, idx[0]), 0) + 1
+                        if lost[(c.name, idx[0])] >= 3:
+                            raise
                         queue.append((c, idx))
                         continue
                     for i, flat in zip(idx, results, strict=True):

@@ -8,10 +8,13 @@ of one spec ask the same points whether they ran in one go, across restarts, or 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+import numpy as np
 import torch
+from scipy.stats import qmc
 
 
 def derive(seed: int, tag: str, *position: int) -> int:
@@ -36,3 +39,16 @@ def torch_seed(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
+
+
+def sobol(dim: int, n: int, seed: int) -> np.ndarray:
+    """The first ``n`` points ``(n, dim)`` of a scrambled Sobol sequence in ``[0, 1)^dim``.
+
+    Computed in float64 with numpy (SciPy), independent of torch's default dtype: torch's
+    ``SobolEngine`` rounds its first point in the default dtype, so a process running at
+    float32 asked different points than one at float64.
+    """
+    if n <= 0:
+        return np.zeros((0, dim))
+    engine = qmc.Sobol(dim, scramble=True, rng=np.random.default_rng(seed))
+    return engine.random_base2(max(0, math.ceil(math.log2(n))))[:n]

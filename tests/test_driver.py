@@ -237,3 +237,31 @@ def test_process_pool_survives_a_dead_worker():
             assert flag.exists()  # a worker really died
     finally:
         flag.unlink(missing_ok=True)
+
+
+def test_requests_do_not_depend_on_torch_default_dtype():
+    """A process at torch's float32 default asks exactly what one at float64 asks."""
+    import json
+    import subprocess
+    import sys
+
+    spec = spec_1d()
+    code = (
+        "import json, sys, torch, ctxcore\n"
+        "torch.set_default_dtype(torch.float32)\n"
+        "spec = ctxcore.StudySpec.model_validate_json(sys.stdin.read())\n"
+        "d = ctxcore.StudyDriver(spec)\n"
+        "out = []\n"
+        "for _ in range(4):\n"
+        "    r = d.ask(); out.append([r.z, r.theta]); d.tell(r, float(r.z[0]) ** 2)\n"
+        "print(json.dumps(out))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], input=spec.model_dump_json(),
+                          capture_output=True, text=True, check=True, timeout=120)
+    driver = StudyDriver(spec)
+    mine = []
+    for _ in range(4):
+        r = driver.ask()
+        mine.append([list(r.z), list(r.theta)])
+        driver.tell(r, float(r.z[0]) ** 2)
+    assert json.loads(proc.stdout) == mine

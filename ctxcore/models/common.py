@@ -43,11 +43,26 @@ def exact() -> Iterator[None]:
     before = torch.get_num_threads()
     torch.set_num_threads(torch_threads())
     try:
-        with gpytorch.settings.fast_computations(False, False, False), \
+        with float64(), gpytorch.settings.fast_computations(False, False, False), \
                 gpytorch.settings.max_cholesky_size(10**7):
             yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextmanager
+def float64() -> Iterator[None]:
+    """torch's default dtype float64 for the block, whatever the caller's default.
+
+    BoTorch and GPyTorch create tensors in the default dtype (raw samples, random initial
+    factors); a caller at float32 would otherwise get other rounding, hence other requests.
+    """
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
 
 
 def get_params(model: torch.nn.Module) -> Params:

@@ -37,6 +37,7 @@ from ctxcore.models.common import (
     exact,
     fit_adam,
     fit_exact,
+    float64,
     set_params,
 )
 from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
@@ -152,7 +153,7 @@ class SolutionModel(HyperparameterBacked):
         Y = torch.tensor(np.array(self.zs), dtype=DTYPE)
         # Construction is random (the DKL network's weights, the ICM factor W of B = WWᵀ + v):
         # seed all of it.
-        with torch_seed(0 if init_seed is None else init_seed):
+        with torch_seed(0 if init_seed is None else init_seed), float64():
             model = self._new_model(X, Y)
         model.to(DTYPE)
         if self.params is not None:

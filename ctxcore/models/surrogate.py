@@ -18,7 +18,14 @@ from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
 
 from ctxcore.errors import NotFittedError
-from ctxcore.models.common import DTYPE, HyperparameterBacked, Params, exact, set_params
+from ctxcore.models.common import (
+    DTYPE,
+    HyperparameterBacked,
+    Params,
+    exact,
+    float64,
+    set_params,
+)
 from ctxcore.models.kernels import product_kernel
 from ctxcore.seeding import torch_seed
 from ctxcore.space import Box
@@ -111,10 +118,11 @@ class Surrogate(HyperparameterBacked):
             raise NotFittedError("the surrogate has no data yet")
         X = torch.tensor(np.array(self.X), dtype=DTYPE)
         Y = torch.tensor(warp_values(self.warp, np.asarray(self.y)), dtype=DTYPE).unsqueeze(-1)
-        model = SingleTaskGP(
-            X, Y, covar_module=product_kernel(self.kernel, self.dz, self.contexts.dim),
-            outcome_transform=Standardize(m=1),
-        )
+        with float64():
+            model = SingleTaskGP(
+                X, Y, covar_module=product_kernel(self.kernel, self.dz, self.contexts.dim),
+                outcome_transform=Standardize(m=1),
+            )
         if self.params is not None:
             set_params(model, self.params)
         model.eval()
