@@ -8,9 +8,13 @@ open-loop schedule (request i is due at ``t0 + i / rate``); a request's latency 
 due time to the end of its response, so a server that falls behind pays for the queue
 (no coordinated omission). Reported: p50, p99, max, errors, achieved rate.
 
+With ``--targets same,replica`` (the default) the same load is then sent to a serving-only
+replica (``CTX_ORCHESTRATE=false``) on the same database, the layout DESIGN.md §7 prescribes for
+controllers: its process never fits, so its tail does not carry the study's GIL-bound work.
+
 Run: ``ctx bench policy_load`` (defaults: 500 req/s for 30 s, then a sweep of 10 s steps to find
-the highest rate with p99 <= 10 ms), or ``python bench/bench_policy_load.py --rate 500
---seconds 30 --sweep 300,500,800,1200,1600``.
+the highest rate with p99 <= 10 ms, on each target), or
+``python bench/bench_policy_load.py --rate 500 --seconds 30 --sweep 300,500,800,1200,1600``.
 """
 
 from __future__ import annotations
@@ -118,6 +122,47 @@ def run_load(port: int, path: str, rate: float, seconds: float) -> dict:
     return out
 
 
+def _serve(port: int, env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([CTX, "serve", "--port", str(port), "--log-level", "warning"],
+                            cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def _wait_healthy(base: str, log: Path) -> None:
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            raise SystemExit(log.read_text()[-3000:])
+        time.sleep(0.3)
+
+
+def _stop(server: subprocess.Popen[bytes]) -> None:
+    if server.poll() is None:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+
+
+def _measure(port: int, path: str, args: argparse.Namespace) -> dict:
+    main_run = run_load(port, path, args.rate, args.seconds)
+    print("main", main_run, flush=True)
+    sweep = []
+    for rate in [float(r) for r in args.sweep.split(",") if r.strip()]:
+        r = run_load(port, path, rate, args.sweep_seconds)
+        print("sweep", r, flush=True)
+        sweep.append(r)
+    ok = [r["rate_target"] for r in sweep if r.get("p99_ms", 1e9) <= 10 and not r["errors"]]
+    return {"main": main_run, "sweep": sweep,
+            "highest_rate_p99_le_10ms": max(ok) if ok else None}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rate", type=float, default=500)
@@ -125,60 +170,49 @@ def main() -> None:
     ap.add_argument("--sweep", default="300,500,800,1200,1600",
                     help="comma-separated rates of 10 s steps ('' to skip)")
     ap.add_argument("--sweep-seconds", type=float, default=10)
+    ap.add_argument("--targets", default="same,replica",
+                    help="which server takes the load: 'same' (the one driving the study) "
+                         "and/or 'replica' (a serving-only replica, CTX_ORCHESTRATE=false, on "
+                         "the same database)")
     args = ap.parse_args()
+    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
 
     tmp = Path(tempfile.mkdtemp(prefix="ctx-load-"))
-    port = _free_port()
+    port, replica_port = _free_port(), _free_port()
     env = {**os.environ, "CTX_DATABASE_URL": f"sqlite:///{tmp / 'load.db'}",
            "CTX_WORKERS": "1", "CTX_TORCH_THREADS": "1"}
-    server = subprocess.Popen([CTX, "serve", "--port", str(port), "--log-level", "warning"],
-                              cwd=ROOT, env=env, stdout=(tmp / "serve.log").open("wb"),
-                              stderr=subprocess.STDOUT, start_new_session=True)
+    server = _serve(port, env, tmp / "serve.log")
+    replica = None
     try:
         base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit((tmp / "serve.log").read_text()[-3000:])
-            time.sleep(0.3)
+        _wait_healthy(base, tmp / "serve.log")
+        if "replica" in targets:
+            replica = _serve(replica_port, {**env, "CTX_ORCHESTRATE": "false"},
+                             tmp / "replica.log")
+            _wait_healthy(f"http://127.0.0.1:{replica_port}", tmp / "replica.log")
         sid = httpx.post(f"{base}/studies", json=POLICY_STUDY).json()["id"]
         while httpx.get(f"{base}/studies/{sid}").json()["status"] != "completed":
             time.sleep(0.5)
         bg = httpx.post(f"{base}/studies", json=BACKGROUND_STUDY).json()["id"]
         time.sleep(3)  # the background study is fitting by now
         path = f"/policy/{sid}?context=0.25,-0.5"
-        assert httpx.get(base + path).status_code == 200
-        main_run = run_load(port, path, args.rate, args.seconds)
-        print("main", main_run, flush=True)
-        sweep = []
-        for rate in [float(r) for r in args.sweep.split(",") if r.strip()]:
-            r = run_load(port, path, rate, args.sweep_seconds)
-            print("sweep", r, flush=True)
-            sweep.append(r)
+        figures: dict[str, object] = {"connections": CONNECTIONS, "cores": os.cpu_count()}
+        for target in targets:
+            p = port if target == "same" else replica_port
+            assert httpx.get(f"http://127.0.0.1:{p}{path}").status_code == 200
+            print("target", target, flush=True)
+            figures[target] = _measure(p, path, args)
         bg_state = httpx.get(f"{base}/studies/{bg}").json()
-        ok = [r["rate_target"] for r in sweep if r.get("p99_ms", 1e9) <= 10 and not r["errors"]]
-        figures = {
-            "main": main_run, "sweep": sweep,
-            "highest_rate_p99_le_10ms": max(ok) if ok else None,
-            "background_study": {"status": bg_state["status"],
-                                 "evaluations": bg_state["progress"]["evaluations"]},
-            "connections": CONNECTIONS, "cores": os.cpu_count(),
-        }
+        figures["background_study"] = {"status": bg_state["status"],
+                                       "evaluations": bg_state["progress"]["evaluations"]}
         cmd = (f"python bench/bench_policy_load.py --rate {args.rate:g} --seconds "
-               f"{args.seconds:g} --sweep {args.sweep} --sweep-seconds {args.sweep_seconds:g}")
+               f"{args.seconds:g} --sweep {args.sweep} --sweep-seconds {args.sweep_seconds:g} "
+               f"--targets {args.targets}")
         write_result("policy_load", figures, cmd)
     finally:
-        if server.poll() is None:
-            os.killpg(server.pid, signal.SIGTERM)
-            try:
-                server.wait(15)
-            except subprocess.TimeoutExpired:
-                os.killpg(server.pid, signal.SIGKILL)
+        _stop(server)
+        if replica is not None:
+            _stop(replica)
 
 
 if __name__ == "__main__":

@@ -348,7 +348,8 @@ class Orchestrator:
 
     def __init__(self, store: Store, executor: Executor, *, lease_ttl: float = 30.0,
                  batch_attempts: int = 3, batch_timeout: float | None = None,
-                 owner: str | None = None, scan_orphans: bool = True) -> None:
+                 owner: str | None = None, scan_orphans: bool = True,
+                 passive: bool = False) -> None:
         self.store = store
         self.executor = executor
         self.lease_ttl = lease_ttl
@@ -356,7 +357,9 @@ class Orchestrator:
         #: Seconds a started batch may run before the orchestrator stops waiting on it.
         self.batch_timeout = batch_timeout
         self.owner = owner or make_owner_id()
-        self.scan_orphans = scan_orphans
+        #: A passive orchestrator (a serving-only replica) never drives a study.
+        self.passive = passive
+        self.scan_orphans = scan_orphans and not passive
         self._runners: dict[str, StudyRunner] = {}
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -384,7 +387,7 @@ class Orchestrator:
     # -- runners ---------------------------------------------------------------------------
     def drive(self, study_id: str) -> StudyRunner | None:
         """Start driving ``study_id`` unless a runner of this process already does."""
-        if self._closing.is_set():
+        if self._closing.is_set() or self.passive:
             return None
         with self._lock:
             runner = self._runners.get(study_id)

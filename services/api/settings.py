@@ -49,6 +49,10 @@ class Settings(BaseSettings):
     objective_modules: str = ""
     #: Resume studies left running (by this or a dead process) when the app starts.
     resume_on_start: bool = True
+    #: False makes a serving-only replica (DESIGN.md §7): it answers every endpoint, /policy
+    #: from its cache, but drives no study; studies it creates or resumes wait for an
+    #: orchestrating replica's supervisor to pick them up (within a third of the lease TTL).
+    orchestrate: bool = True
 
     @property
     def objective_module_prefixes(self) -> tuple[str, ...]:
