@@ -136,7 +136,9 @@ def evaluate(
     """Table II of the paper: adapted and fixed MPCs on one list of randomized scenarios.
 
     Resumable: runs are appended to DIR/runs.jsonl; the same command skips stored runs.
+    With CTX_BROKER_URL set the runs go to Celery workers (ctx worker), --workers tasks at once.
     """
+    from services.api.settings import Settings
     from services.evaluate import EvaluateError, load_files, load_study
     from services.evaluate import evaluate as run_eval
 
@@ -147,7 +149,8 @@ def evaluate(
         code = run_eval(inputs, runs=runs, out=out, workers=workers, seed=seed,
                         batch_size=batch_size, max_new_runs=max_new_runs,
                         controllers=controllers.split(",") if controllers else None,
-                        figures=figures, argmax_tol=argmax_tol)
+                        figures=figures, argmax_tol=argmax_tol,
+                        broker_url=Settings().broker_url)
     except EvaluateError as exc:
         _fail(str(exc))
     raise typer.Exit(code)

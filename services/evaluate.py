@@ -11,6 +11,7 @@ import hashlib
 import json
 import os
 import time
+from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,9 +26,12 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from ctxcore.errors import ObjectiveError
 from ctxcore.evaluation import (
     Controller,
     EvalSetup,
+    LostRuns,
+    RunTask,
     default_controllers,
     make_scenarios,
     policy_heatmaps,
@@ -124,6 +128,69 @@ def load_files(policy_path: Path, surrogate_path: Path | None) -> Inputs:
                   str(surrogate_path) if surrogate_path else None)
 
 
+class CeleryRuns:
+    """Sends batches of runs to Celery workers as ``ctx.evaluate_runs`` (a ctxcore-executor
+    look-alike: ``submit`` returns a future resolved by one poller thread)."""
+
+    TASK = "ctx.evaluate_runs"
+
+    def __init__(self, broker_url: str, backend_url: str | None = None, *,
+                 parallelism: int = 4, poll_interval: float = 0.05) -> None:
+        import threading
+
+        from celery import Celery
+
+        self.app = Celery("ctx-evaluate", broker=broker_url, backend=backend_url or broker_url)
+        self.app.conf.update(task_serializer="json", result_serializer="json",
+                             accept_content=["json"], broker_connection_retry_on_startup=True)
+        self.parallelism = parallelism
+        self._poll_interval = poll_interval
+        self._pending: dict[str, tuple[Any, futures.Future[Any]]] = {}
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._poller = threading.Thread(target=self._poll, name="ctx-evaluate-poller",
+                                        daemon=True)
+        self._poller.start()
+
+    def submit(self, task: RunTask, z: Any, theta: Any, seeds: list[int]) -> futures.Future[Any]:
+        """Send one batch (``seeds`` are scenario indices)."""
+        res = self.app.send_task(self.TASK, args=[task.to_dict(), [int(i) for i in seeds]])
+        fut: futures.Future[Any] = futures.Future()
+        with self._lock:
+            self._pending[res.id] = (res, fut)
+        return fut
+
+    def _poll(self) -> None:
+        while not self._closed.wait(self._poll_interval):
+            with self._lock:
+                items = list(self._pending.items())
+            for tid, (res, fut) in items:
+                try:
+                    if not res.ready():
+                        continue
+                    value = res.get(propagate=False)
+                    if res.failed() or not isinstance(value, dict):
+                        fut.set_exception(LostRuns(f"task {tid} failed: {value!r}"))
+                    elif "error" in value:
+                        fut.set_exception(EvaluateError(f"worker {value.get('worker')}: "
+                                                        f"{value['error']}"))
+                    else:
+                        fut.set_result(value["runs"])
+                    res.forget()
+                except Exception as exc:  # the backend hiccuped: the batch is run again
+                    fut.set_exception(LostRuns(f"task {tid}: {exc}"))
+                with self._lock:
+                    self._pending.pop(tid, None)
+
+    def close(self) -> None:
+        self._closed.set()
+        with self._lock:
+            for res, fut in self._pending.values():
+                res.revoke()
+                fut.cancel()
+            self._pending.clear()
+
+
 def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -131,8 +198,12 @@ def _digest(obj: Any) -> str:
 def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed: int,
              batch_size: int = 2, max_new_runs: int | None = None,
              controllers: list[str] | None = None, figures: bool = True,
-             argmax_tol: float = 1e-3, console: Console | None = None) -> int:
-    """Run (or resume) the evaluation and write the report; returns the exit code."""
+             argmax_tol: float = 1e-3, broker_url: str | None = None,
+             console: Console | None = None) -> int:
+    """Run (or resume) the evaluation and write the report; returns the exit code.
+
+    ``broker_url``: send the runs to Celery workers (``ctx worker``) instead of a local pool.
+    """
     from ctxcore.executors import make_executor
 
     console = console or Console(stderr=True)
@@ -166,7 +237,12 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
                   f"controllers: {', '.join(c.name for c in rows)}")
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # read by the spawned workers: tiny matrices per run
-    executor = make_executor(workers)
+    executor: Any
+    if broker_url:
+        console.print(f"sending runs to Celery workers on {broker_url} (task {CeleryRuns.TASK})")
+        executor = CeleryRuns(broker_url, parallelism=workers or 4)
+    else:
+        executor = make_executor(workers)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn())
     t0 = time.perf_counter()
@@ -181,7 +257,7 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
             records = run_evaluation(setup, rows, runs, out, executor=executor,
                                      batch_size=batch_size, max_new_runs=max_new_runs,
                                      on_progress=on_progress, meta=meta)
-    except ValueError as exc:
+    except (ValueError, ObjectiveError) as exc:
         raise EvaluateError(str(exc)) from None
     except KeyboardInterrupt:
         console.print(f"[yellow]interrupted[/]: finished runs are stored in {out}; the same "

@@ -2,16 +2,20 @@
 
 The fixture is a real ``ctx run`` of ``cav_intersection`` with a very small budget (6
 evaluations of 2 runs) in this process; it must write ``surrogate.json`` beside ``policy.json``.
-The evaluation uses 8 scenarios per controller (the issue says 50: 6 controllers × 50 runs take
-~3 min on this shared 2-core machine, over the suite's budget); every check below is about the
-protocol, not the statistics, and holds for any number of runs.
+The evaluation uses 24 scenarios per controller (the issue says 50: 6 controllers × 50 runs
+took 43 s of this module's 59 s on this 2-core machine when idle, and twice that when it is
+busy — over the ~90 s budget); every check below is about the protocol, not the statistics,
+and holds for any number of runs.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +34,9 @@ from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.cav import CavParams, run_metrics, simulate
 from ctxcore.policy import Policy
 from services.cli import app
+from tests.service_fixtures import CTX, REDIS_HOST, REDIS_PORT, require_service, start_process
 
-RUNS = 8
+RUNS = 24
 SEED = 1
 CONTROLLERS = ["adaptive1", "adaptive2", "fixed_safety", "fixed_time", "fixed_accel",
                "adaptive1_true"]
@@ -233,6 +238,41 @@ def test_study_from_the_store_and_missing_surrogate(evaluated: tuple[Path, str],
     assert "adaptive2" not in [r["controller"] for r in table["controllers"]]
     code, text = _invoke(["evaluate", "--study", "nope", "--runs", "1"], env=env)
     assert code == 2 and "no study 'nope'" in " ".join(text.split())
+
+
+def test_runs_on_celery_workers_equal_local_runs(evaluated: tuple[Path, str], study_dir: Path,
+                                                tmp_path: Path) -> None:
+    """With CTX_BROKER_URL set the runs go to a real ``ctx worker`` (task ctx.evaluate_runs)."""
+    require_service("Redis", REDIS_HOST, REDIS_PORT)
+    import redis
+
+    db = 12  # not the service tests' database (13): they flush theirs
+    redis.Redis(host=REDIS_HOST, port=REDIS_PORT, db=db).flushdb()
+    broker = f"redis://{REDIS_HOST}:{REDIS_PORT}/{db}"
+    log = tmp_path / "worker.log"
+    proc = start_process([CTX, "worker", "-c", "1", "-n", f"eval-{os.getpid()}@%h"],
+                         {"CTX_BROKER_URL": broker}, log)
+    try:
+        deadline = time.monotonic() + 60
+        while b"ready." not in log.read_bytes():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+            time.sleep(0.3)
+        code, text = _invoke(["evaluate", "--policy", str(study_dir / "policy.json"),
+                              "--surrogate", str(study_dir / "surrogate.json"), "--runs", "2",
+                              "--controllers", "adaptive2,fixed_time", "--no-figures",
+                              "--out", str(tmp_path / "c"), "--seed", str(SEED)],
+                             env={"CTX_BROKER_URL": broker})
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(15)
+    assert code == 0, text
+    assert "ctx.evaluate_runs" in " ".join(text.split())
+    assert b"ctx.evaluate_runs" in log.read_bytes()
+    out, _ = evaluated
+    ref = {(r["controller"], r["index"]): r for r in _rows(out / "runs.csv")}
+    for r in _rows(tmp_path / "c" / "runs.csv"):
+        for k in ("travel_time", "accel_integral", "g_coll", "value"):
+            assert float(r[k]) == float(ref[(r["controller"], r["index"])][k]), k
 
 
 def test_timing_histogram_quantiles() -> None:

@@ -30,3 +30,23 @@ def evaluate_batch(self: Task, objective: str, params: dict[str, Any], z: list[f
     except ObjectiveError as exc:
         return {"error": str(exc), "worker": worker, "seconds": time.perf_counter() - t0}
     return {"runs": runs, "worker": worker, "seconds": time.perf_counter() - t0}
+
+
+@app.task(name="ctx.evaluate_runs", bind=True)
+def evaluate_runs(self: Task, task: dict[str, Any], indices: list[int]) -> dict[str, Any]:
+    """Run scenarios ``indices`` of one controller of ``ctx evaluate`` (``ctxcore.evaluation``).
+
+    ``task`` is ``RunTask.to_dict()``. Returns ``{"runs": [flat record, ...] (index order),
+    "worker", "seconds"}`` or ``{"error": message, ...}``. Idempotent: the client keys runs by
+    (controller, scenario index) and stores each once.
+    """
+    from ctxcore.evaluation import RunTask
+
+    t0 = time.perf_counter()
+    worker = f"{self.request.hostname or 'celery'}/{os.getpid()}"
+    try:
+        runs = RunTask.from_dict(task).run_many(indices)
+    except Exception as exc:  # report it to the client, which stops with the message
+        return {"error": f"{type(exc).__name__}: {exc}", "worker": worker,
+                "seconds": time.perf_counter() - t0}
+    return {"runs": runs, "worker": worker, "seconds": time.perf_counter() - t0}
