@@ -670,7 +670,7 @@ def render_table(table: Mapping[str, Any], *, meta: Mapping[str, Any] | None = N
         lines += ["## Timing (ms per control step, over every step of every run)", "",
                   "| timer | median | p99 | steps |", "| --- | ---: | ---: | ---: |"]
         names = {"policy": "policy query μ_s(θ̂)", "irl": "IRL estimator step",
-                 "mpc": "MPC step (CasADi + IPOPT)",
+                 "mpc": "MPC step (the CAV MPC of cav/mpc.py)",
                  "argmax": "adaptive #2 argmax, per step (reuse included)",
                  "argmax_solve": "adaptive #2 argmax, per actual solve"}
         for key, label in names.items():
