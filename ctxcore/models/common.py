@@ -44,7 +44,12 @@ def exact() -> Iterator[None]:
     torch.set_num_threads(torch_threads())
     try:
         with float64(), gpytorch.settings.fast_computations(False, False, False), \
-                gpytorch.settings.max_cholesky_size(10**7):
+                gpytorch.settings.max_cholesky_size(10**7), warnings.catch_warnings():
+            # A multi-start restart that ends abnormally is retried by BoTorch itself; its
+            # warnings would only break a progress bar.
+            warnings.filterwarnings("ignore", category=OptimizationWarning)
+            warnings.filterwarnings("ignore", message="Optimization failed",
+                                    category=RuntimeWarning)
             yield
     finally:
         torch.set_num_threads(before)
