@@ -132,6 +132,24 @@ def process_group() -> Iterator[list[subprocess.Popen[bytes]]]:
         _stop(p)
 
 
+def wait_serving(base: str, log: Path, proc: subprocess.Popen[bytes] | None = None,
+                 statuses: tuple[int, ...] = (200,), timeout: float = 60.0) -> None:
+    """Poll ``GET base/healthz`` until it answers one of ``statuses``; on timeout (or when
+    ``proc`` exits) fail with the tail of the server's log."""
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=2).status_code in statuses:
+                return
+        except httpx.HTTPError:
+            pass
+        if (proc is not None and proc.poll() is not None) or time.monotonic() > deadline:
+            raise AssertionError(f"ctx serve did not start:\n{log.read_text()[-3000:]}")
+        time.sleep(0.3)
+
+
 def wait_status(client, study_id: str, statuses: tuple[str, ...] = ("completed", "failed",
                                                                     "cancelled"),
                 timeout: float = 120.0) -> dict:

@@ -38,6 +38,7 @@ from service_fixtures import (  # noqa: F401
     process_group,
     require_service,
     start_process,
+    wait_serving,
     wait_status,
 )
 from sqlalchemy import func, select
@@ -128,16 +129,9 @@ def start_server(env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes
     proc = start_process([CTX, "serve", "--port", str(port), "--log-level", "warning"],
                          {**ENV, **env}, log)
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=2).status_code in (200, 503):
-                return proc, base
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise AssertionError(f"ctx serve did not start:\n{log.read_text()[-3000:]}")
-        time.sleep(0.3)
+    # 503: serving, with the broker down (the outage test starts servers then).
+    wait_serving(base, log, proc, statuses=(200, 503), timeout=90)
+    return proc, base
 
 
 def kill(proc: subprocess.Popen[bytes]) -> None:

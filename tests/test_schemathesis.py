@@ -14,12 +14,16 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
-from service_fixtures import CTX, free_port, process_group, start_process  # noqa: F401
+from service_fixtures import (  # noqa: F401
+    CTX,
+    free_port,
+    process_group,
+    start_process,
+    wait_serving,
+)
 
 SCHEMATHESIS = str(Path(sys.executable).with_name("schemathesis"))
 MAX_EXAMPLES = 25
@@ -35,15 +39,7 @@ def test_openapi_fuzzing_finds_nothing(tmp_path: Path, process_group) -> None:  
     process_group.append(start_process([CTX, "serve", "--port", str(port), "--log-level",
                                         "warning"], env, tmp_path / "serve.log"))
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()[-3000:]
-        time.sleep(0.3)
+    wait_serving(base, tmp_path / "serve.log")
     out = subprocess.run(
         [SCHEMATHESIS, "run", f"{base}/openapi.json", "--max-examples", str(MAX_EXAMPLES),
          "--seed", "20240601", "--workers", "1",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import httpx
 import pytest
@@ -17,6 +16,7 @@ from service_fixtures import (  # noqa: F401
     process_group,
     redis_broker,
     start_process,
+    wait_serving,
     wait_status,
 )
 from sqlalchemy import func, select
@@ -86,15 +86,7 @@ def test_serve_and_worker_processes(tmp_path, redis_broker: str, celery_worker, 
     process_group.append(start_process([CTX, "serve", "--port", str(port)], env,
                                        tmp_path / "serve.log"))
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, (tmp_path / "serve.log").read_text()[-3000:]
-        time.sleep(0.3)
+    wait_serving(base, tmp_path / "serve.log")
     with httpx.Client(base_url=base, timeout=10) as client:
         r = client.post("/studies", json={**TINY_SPEC, "seed": 11})
         assert r.status_code == 201
