@@ -23,9 +23,6 @@ import argparse
 import asyncio
 import multiprocessing as mp
 import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,10 +31,7 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.common import stats, write_result  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-CTX = str(Path(sys.executable).with_name("ctx"))
+from bench.common import free_port, serve, stats, stop, write_result  # noqa: E402
 
 POLICY_STUDY = {
     "name": "load-policy",
@@ -51,12 +45,6 @@ BACKGROUND_STUDY = {**POLICY_STUDY, "name": "load-background",
                     "outer": {"iterations": 200, "initial": 2},
                     "inner": {"iterations": 10, "initial": 3}}
 CONNECTIONS = 8
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def _connection(port: int, path: bytes, due: list[float], out: list[float],
@@ -122,34 +110,6 @@ def run_load(port: int, path: str, rate: float, seconds: float) -> dict:
     return out
 
 
-def _serve(port: int, env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([CTX, "serve", "--port", str(port), "--log-level", "warning"],
-                            cwd=ROOT, env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def _wait_healthy(base: str, log: Path) -> None:
-    deadline = time.monotonic() + 90
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            raise SystemExit(log.read_text()[-3000:])
-        time.sleep(0.3)
-
-
-def _stop(server: subprocess.Popen[bytes]) -> None:
-    if server.poll() is None:
-        os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-
-
 def _measure(port: int, path: str, args: argparse.Namespace) -> dict:
     main_run = run_load(port, path, args.rate, args.seconds)
     print("main", main_run, flush=True)
@@ -178,18 +138,16 @@ def main() -> None:
     targets = [t.strip() for t in args.targets.split(",") if t.strip()]
 
     tmp = Path(tempfile.mkdtemp(prefix="ctx-load-"))
-    port, replica_port = _free_port(), _free_port()
+    port, replica_port = free_port(), free_port()
     env = {**os.environ, "CTX_DATABASE_URL": f"sqlite:///{tmp / 'load.db'}",
            "CTX_WORKERS": "1", "CTX_TORCH_THREADS": "1"}
-    server = _serve(port, env, tmp / "serve.log")
+    server = serve(port, env, tmp / "serve.log")
     replica = None
     try:
         base = f"http://127.0.0.1:{port}"
-        _wait_healthy(base, tmp / "serve.log")
         if "replica" in targets:
-            replica = _serve(replica_port, {**env, "CTX_ORCHESTRATE": "false"},
-                             tmp / "replica.log")
-            _wait_healthy(f"http://127.0.0.1:{replica_port}", tmp / "replica.log")
+            replica = serve(replica_port, {**env, "CTX_ORCHESTRATE": "false"},
+                            tmp / "replica.log")
         sid = httpx.post(f"{base}/studies", json=POLICY_STUDY).json()["id"]
         while httpx.get(f"{base}/studies/{sid}").json()["status"] != "completed":
             time.sleep(0.5)
@@ -210,9 +168,9 @@ def main() -> None:
                f"--targets {args.targets}")
         write_result("policy_load", figures, cmd)
     finally:
-        _stop(server)
+        stop(server)
         if replica is not None:
-            _stop(replica)
+            stop(replica)
 
 
 if __name__ == "__main__":

@@ -13,10 +13,6 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,10 +21,8 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.common import stats, write_result  # noqa: E402
+from bench.common import CTX, free_port, serve, start, stats, stop, write_result  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
-CTX = str(Path(sys.executable).with_name("ctx"))
 BROKER = "redis://127.0.0.1:6379/12"
 
 STUDY = {
@@ -38,26 +32,6 @@ STUDY = {
     "variables": [{"name": "x", "low": -1, "high": 1}, {"name": "y", "low": -1, "high": 1}],
     "outer": {"iterations": 4, "initial": 2}, "inner": {"iterations": 2, "initial": 3},
 }
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(args, cwd=ROOT, env={**os.environ, **env}, stdout=log.open("wb"),
-                            stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def _load(url: str, rate: float, seconds: float, queue: mp.Queue) -> None:
@@ -83,19 +57,12 @@ def _load(url: str, rate: float, seconds: float, queue: mp.Queue) -> None:
 
 
 def bench_policy(rate: float, seconds: float, tmp: Path) -> dict:
-    port = _free_port()
+    port = free_port()
     env = {"CTX_DATABASE_URL": f"sqlite:///{tmp / 'bench.db'}", "CTX_BROKER_URL": "",
            "CTX_WORKERS": "0"}
-    proc = _start([CTX, "serve", "--port", str(port), "--log-level", "warning"], env,
-                  tmp / "serve.log")
+    proc = serve(port, env, tmp / "serve.log")
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(200):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
         sid = httpx.post(f"{base}/studies", json=STUDY, timeout=10).json()["id"]
         while httpx.get(f"{base}/studies/{sid}").json()["status"] not in ("completed",
                                                                            "failed"):
@@ -107,7 +74,7 @@ def bench_policy(rate: float, seconds: float, tmp: Path) -> dict:
         samples, achieved = queue.get(timeout=seconds * 5 + 60)
         client.join()
     finally:
-        _stop(proc)
+        stop(proc)
     s = stats(samples, "ms")
     return {"rate_req_s": rate, "achieved_req_s": round(achieved, 1), "seconds": seconds,
             "p50_ms": s["median_ms"], "p99_ms": s["p99_ms"], "p90_ms": s["p90_ms"],
@@ -134,7 +101,7 @@ def bench_cav(tmp: Path, repeats: int) -> dict:
     z, theta = [-1.0, 0.0], [0.0, 0.0]
     out = {}
     for n in (1, 2):
-        workers = [_start([CTX, "worker", "-c", "1", "-n", f"bench{n}-{i}@%h", "--loglevel",
+        workers = [start([CTX, "worker", "-c", "1", "-n", f"bench{n}-{i}@%h", "--loglevel",
                            "WARNING"], {"CTX_BROKER_URL": BROKER},
                           tmp / f"worker{n}-{i}.log") for i in range(n)]
         executor = CeleryExecutor(BROKER)
@@ -146,7 +113,7 @@ def bench_cav(tmp: Path, repeats: int) -> dict:
         finally:
             executor.close()
             for w in workers:
-                _stop(w)
+                stop(w)
         out[f"workers_{n}_s"] = min(times)
         out[f"workers_{n}_all_s"] = times
     out["ratio_2_over_1"] = out["workers_2_s"] / out["workers_1_s"]

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
+import socket
 import subprocess
 import sys
 import time
@@ -95,3 +97,50 @@ def write_result(name: str, figures: dict[str, Any], command: str | None = None)
     print(json.dumps(figures, indent=2))
     print(f"wrote {path}")
     return path
+
+
+# -- processes of the service benchmarks -----------------------------------------------------
+ROOT = Path(__file__).resolve().parent.parent
+CTX = str(Path(sys.executable).with_name("ctx"))
+
+
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
+    """Start ``args`` in its own process group with ``env`` over this environment."""
+    return subprocess.Popen(args, cwd=ROOT, env={**os.environ, **env}, stdout=log.open("wb"),
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def serve(port: int, env: dict[str, str], log: Path, timeout: float = 90.0
+          ) -> subprocess.Popen[bytes]:
+    """``ctx serve`` on ``port``, returned once ``/healthz`` answers 200."""
+    import httpx
+
+    proc = start([CTX, "serve", "--port", str(port), "--log-level", "warning"], env, log)
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            stop(proc)
+            raise SystemExit(f"ctx serve did not start:\n{log.read_text()[-3000:]}")
+        time.sleep(0.3)
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM the process group, SIGKILL after 15 s."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
