@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import traceback
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
@@ -115,6 +116,13 @@ class InProcessExecutor(Executor):
         return fut
 
 
+def _ignore_sigint() -> None:
+    """Pool workers ignore Ctrl-C: the terminal sends SIGINT to the whole process group, and
+    only the parent should react (stop submitting, keep what is stored); a child killed by it
+    would print a traceback and break the pool. The parent's shutdown still ends the children."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class ProcessPoolExecutor(Executor):
     """A local pool of worker processes (the embedded default).
 
@@ -128,7 +136,8 @@ class ProcessPoolExecutor(Executor):
 
     def _new_pool(self) -> futures.ProcessPoolExecutor:
         return futures.ProcessPoolExecutor(max_workers=self.parallelism,
-                                           mp_context=mp.get_context("spawn"))
+                                           mp_context=mp.get_context("spawn"),
+                                           initializer=_ignore_sigint)
 
     def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
                seeds: Sequence[int]) -> futures.Future[list[RunResult]]:

@@ -34,7 +34,14 @@ from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.cav import CavParams, run_metrics, simulate
 from ctxcore.policy import Policy
 from services.cli import app
-from tests.service_fixtures import CTX, REDIS_HOST, REDIS_PORT, require_service, start_process
+from tests.service_fixtures import (  # noqa: F401
+    CTX,
+    REDIS_HOST,
+    REDIS_PORT,
+    process_group,
+    require_service,
+    start_process,
+)
 
 RUNS = 24
 SEED = 1
@@ -171,6 +178,40 @@ def test_interrupted_evaluation_resumes_to_the_same_table(evaluated: tuple[Path,
     assert (part / "table.json").read_text() == (out / "table.json").read_text()
     code, text = _invoke(args)  # nothing left to run: the same table again
     assert code == 0, text
+    assert (part / "table.json").read_text() == (out / "table.json").read_text()
+
+
+@pytest.mark.timeout(240)
+def test_ctrl_c_on_a_pool_evaluation_keeps_runs_and_resumes(evaluated: tuple[Path, str],
+                                                            study_dir: Path, tmp_path: Path,
+                                                            process_group: list) -> None:  # noqa: F811
+    """A real Ctrl-C (SIGINT to the whole process group, as a terminal sends it) during a
+    2-process pool evaluation: exit 130 with the resume hint and no traceback from the pool
+    workers; the same command then finishes with the table of an uninterrupted run."""
+    out, _ = evaluated
+    part = tmp_path / "ev"
+    args = [CTX, "evaluate", "--policy", str(study_dir / "policy.json"), "--surrogate",
+            str(study_dir / "surrogate.json"), "--runs", str(RUNS), "--workers", "2",
+            "--out", str(part), "--seed", str(SEED), "--no-figures"]
+    log = tmp_path / "interrupted.log"
+    proc = start_process(args, {}, log)
+    process_group.append(proc)
+    deadline = time.monotonic() + 150
+    while not ((part / "runs.jsonl").exists()
+               and len((part / "runs.jsonl").read_text().splitlines()) >= 3):
+        assert proc.poll() is None, log.read_text()
+        assert time.monotonic() < deadline, log.read_text()
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=60) == 130, log.read_text()
+    text = log.read_text()
+    assert "interrupted" in text and "Traceback" not in text and "KeyboardInterrupt" not in text
+    kept = len((part / "runs.jsonl").read_text().splitlines())
+    assert 3 <= kept < RUNS * len(CONTROLLERS)
+    proc = start_process(args, {}, tmp_path / "resumed.log")
+    process_group.append(proc)
+    assert proc.wait(timeout=150) == 0, (tmp_path / "resumed.log").read_text()
+    assert f"stored before {kept}" in (tmp_path / "resumed.log").read_text()
     assert (part / "table.json").read_text() == (out / "table.json").read_text()
 
 

@@ -121,6 +121,12 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["policy_version"] == 3
     assert summary["progress"]["evaluations"] == 2 + 3 * 2
+    import sqlite3
+
+    with sqlite3.connect(out / "ctx.db") as conn:  # the best of every evaluation, by SQL
+        best = conn.execute("select min(value) from evaluations where status='done'").fetchone()[0]
+    assert TINY_SPEC.get("sense", "minimize") == "minimize"
+    assert summary["best"]["value"] == pytest.approx(best, abs=0)
     assert (out / "policy.png").read_bytes().startswith(b"\x89PNG")
 
 
