@@ -711,14 +711,18 @@ class Progress:
 def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, out: Path, *,
                    executor: Any = None, batch_size: int = 2, max_new_runs: int | None = None,
                    on_progress: Callable[[Progress], None] | None = None,
-                   meta: Mapping[str, Any] | None = None) -> dict[tuple[str, int], dict[str, Any]]:
+                   meta: Mapping[str, Any] | None = None,
+                   should_stop: Callable[[], bool] | None = None,
+                   ) -> dict[tuple[str, int], dict[str, Any]]:
     """Run every missing ``(controller, index < n)`` and append its record to ``runs.jsonl``.
 
     ``executor``: a ctxcore :class:`~ctxcore.executors.Executor` (default in-process). Work is
     ordered scenario-major (a block of ``batch_size`` scenarios for every controller, then the
     next block) so that a partial evaluation covers every controller evenly. Stops after
-    ``max_new_runs`` new runs. ``meta`` is stored in ``meta.json`` on the first call and must
-    match on a resume (same scenarios and models), else ``ValueError``.
+    ``max_new_runs`` new runs, or once ``should_stop()`` is true (checked between batches;
+    the batches in flight are dropped, stored runs are kept). ``meta`` is stored in
+    ``meta.json`` on the first call and must match on a resume (same scenarios and models),
+    else ``ValueError``.
     """
     from ctxcore.executors import InProcessExecutor
 
@@ -772,6 +776,8 @@ def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, 
     with runs_path.open("a") as fh:
         try:
             while queue or pending:
+                if should_stop is not None and should_stop():
+                    break
                 while queue and len(pending) < width:
                     submit(*queue.pop())
                 done, _ = futures.wait(pending, return_when=futures.FIRST_COMPLETED)

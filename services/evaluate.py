@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import threading
 import time
 from concurrent import futures
 from dataclasses import dataclass
@@ -191,6 +193,27 @@ class CeleryRuns:
             self._pending.clear()
 
 
+class _StopOnCtrlC(threading.Event):
+    """While active, the first Ctrl-C only sets the flag (the evaluation loop stops between
+    batches, so no KeyboardInterrupt lands inside the process pool's own locking, which can
+    hang its shutdown); a second one raises KeyboardInterrupt as usual."""
+
+    def __enter__(self) -> _StopOnCtrlC:
+        self._installed = threading.current_thread() is threading.main_thread()
+        if self._installed:  # signal handlers can only be set from the main thread
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.is_set():
+            raise KeyboardInterrupt
+        self.set()
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous or signal.SIG_DFL)
+
+
 def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -246,8 +269,9 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn())
     t0 = time.perf_counter()
+    stop = _StopOnCtrlC()
     try:
-        with Progress(*columns, console=console) as bar:
+        with stop, Progress(*columns, console=console) as bar:
             task = bar.add_task("runs", total=runs * len(rows), info="")
 
             def on_progress(p: Any) -> None:
@@ -256,15 +280,18 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
 
             records = run_evaluation(setup, rows, runs, out, executor=executor,
                                      batch_size=batch_size, max_new_runs=max_new_runs,
-                                     on_progress=on_progress, meta=meta)
+                                     on_progress=on_progress, meta=meta,
+                                     should_stop=stop.is_set)
     except (ValueError, ObjectiveError) as exc:
         raise EvaluateError(str(exc)) from None
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # a second Ctrl-C: stop at once
+        stop.set()
+    finally:
+        executor.close()
+    if stop.is_set():
         console.print(f"[yellow]interrupted[/]: finished runs are stored in {out}; the same "
                       "command resumes")
         return 130
-    finally:
-        executor.close()
     table = write_report(out, records, rows, runs, meta)
     console.print(f"runs took {time.perf_counter() - t0:.1f} s")
     if figures:
