@@ -32,13 +32,7 @@ def load_study_dir(directory: Path) -> tuple[Any, list[Any]]:
     if count != 1:
         raise SystemExit(f"{directory}/ctx.db holds {count} studies; expected the one of ctx run")
     study = studies[0]
-    rows: list[Any] = []
-    while True:
-        page, total = store.evaluations(study.id, 1000, len(rows))
-        rows += page
-        if not page or len(rows) >= total:
-            break
-    return study, [r for r in rows if r.status == "done"]
+    return study, [r for r in store.all_evaluations(study.id) if r.status == "done"]
 
 
 def _gaps(rows: list[Any]) -> list[float]:

@@ -169,15 +169,6 @@ class EmbeddedRun:
         if surrogate is not None:
             (self.out / "surrogate.json").write_text(json.dumps(surrogate))
 
-    def _all_evaluations(self, page: int = 1000) -> list:
-        """Every stored evaluation, page by page (a long study has more than one page)."""
-        out: list = []
-        while True:
-            got = self.engine.service.evaluations(self.study_id, limit=page, offset=len(out))
-            out += got.data
-            if not got.data or len(out) >= got.count:
-                return out
-
     def _write_outputs(self) -> None:
         store, service = self.engine.store, self.engine.service
         st = service.get(self.study_id)
@@ -186,7 +177,7 @@ class EmbeddedRun:
             (self.out / "policy.json").write_text(json.dumps(row.artifact))
             policy_png(Policy(row.artifact), self.out / "policy.png")
         self._write_surrogate()
-        done = [e for e in self._all_evaluations() if e.value is not None]
+        done = [e for e in service.all_evaluations(self.study_id) if e.value is not None]
         best = max(done, key=lambda e: self.spec.sign * e.value) if done else None  # type: ignore[operator]
         summary = {
             "study_id": self.study_id, "name": self.spec.name, "status": st.status,

@@ -116,13 +116,21 @@ class StudyService:
         return self.get(study_id)
 
     # -- views -----------------------------------------------------------------------------
+    def _names(self, study_id: str) -> tuple[list[str], list[str]]:
+        """The context and variable names of a study (404 when there is none)."""
+        spec = self._row(study_id).spec
+        return [c["name"] for c in spec["contexts"]], [v["name"] for v in spec["variables"]]
+
     def evaluations(self, study_id: str, limit: int, offset: int) -> schemas.EvaluationsPublic:
-        row = self._row(study_id)
-        ctx = [c["name"] for c in row.spec["contexts"]]
-        var = [v["name"] for v in row.spec["variables"]]
+        ctx, var = self._names(study_id)
         evs, count = self.store.evaluations(study_id, limit, offset)
         return schemas.EvaluationsPublic(data=[self._evaluation(e, ctx, var) for e in evs],
                                          count=count, limit=limit, offset=offset)
+
+    def all_evaluations(self, study_id: str) -> list[schemas.EvaluationPublic]:
+        """Every evaluation of a study (``ctx run``'s summary), not one page."""
+        ctx, var = self._names(study_id)
+        return [self._evaluation(e, ctx, var) for e in self.store.all_evaluations(study_id)]
 
     @staticmethod
     def _evaluation(e: EvaluationRow, ctx: Sequence[str], var: Sequence[str]
@@ -135,9 +143,7 @@ class StudyService:
             finished_at=e.finished_at, seconds=e.seconds)
 
     def solutions(self, study_id: str) -> schemas.SolutionsPublic:
-        row = self._row(study_id)
-        ctx = [c["name"] for c in row.spec["contexts"]]
-        var = [v["name"] for v in row.spec["variables"]]
+        ctx, var = self._names(study_id)
         sols = self.store.solutions(study_id)
         return schemas.SolutionsPublic(data=[schemas.SolutionPublic(
             outer=s.outer, context=_named(ctx, s.theta), variables=_named(var, s.z))

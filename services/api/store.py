@@ -281,6 +281,15 @@ class Store:
                             .values(status="cancelled", finished_at=utcnow()))
             return int(res.rowcount)
 
+    def all_evaluations(self, study_id: str, page: int = 1000) -> list[EvaluationRow]:
+        """Every evaluation of a study in request order, read page by page."""
+        rows: list[EvaluationRow] = []
+        while True:
+            got, count = self.evaluations(study_id, page, len(rows))
+            rows += got
+            if not got or len(rows) >= count:
+                return rows
+
     def evaluations(self, study_id: str, limit: int, offset: int
                     ) -> tuple[list[EvaluationRow], int]:
         """A page of a study's evaluations in request order, and the total count."""
