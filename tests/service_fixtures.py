@@ -42,10 +42,14 @@ def require_service(name: str, host: str, port: int) -> None:
         with socket.create_connection((host, port), timeout=2):
             return
     except OSError as exc:
-        msg = f"{name} is not reachable at {host}:{port}: {exc}"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        fail_or_skip(f"{name} is not reachable at {host}:{port}: {exc}")
+
+
+def fail_or_skip(msg: str) -> None:
+    """A missing service or tool: fail under ``CI=true`` (CI must never skip), skip otherwise."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(msg)
+    pytest.skip(msg)
 
 
 def free_port() -> int:

@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
-from service_fixtures import ROOT, free_port
+from service_fixtures import ROOT, fail_or_skip, free_port
 
 from ctxcore.policy import Policy
 from services.api.dashboard import STATIC_DIR
@@ -140,9 +140,7 @@ def _require_browser() -> None:
     if reason is None and not os.access(CHROMIUM, os.X_OK):
         reason = f"{CHROMIUM} is missing (apt-get install chromium)"
     if reason is not None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(reason)
-        pytest.skip(reason)
+        fail_or_skip(reason)
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,7 @@ from service_fixtures import (  # noqa: F401
     REDIS_HOST,
     REDIS_PORT,
     ROOT,
+    fail_or_skip,
     free_port,
     pg_url,
     process_group,
@@ -237,10 +238,7 @@ def own_redis(tmp_path: Path) -> Iterator[dict]:
     """A private ``redis-server`` on a free port (never the machine's 6379), restartable."""
     exe = "/usr/bin/redis-server"
     if not Path(exe).exists():
-        msg = "redis-server is not installed"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
+        fail_or_skip("redis-server is not installed")
     port = free_port()
     state: dict = {"port": port, "proc": None}
 
