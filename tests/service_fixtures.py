@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -17,6 +16,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from bench.common import stop  # the benches' process-group stop: SIGTERM, SIGKILL after 15 s
 
 PG_HOST, PG_PORT = "127.0.0.1", 5432
 REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
@@ -92,14 +93,6 @@ def redis_broker() -> str:
     return BROKER_URL
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
 
 
 def start_process(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
@@ -124,7 +117,7 @@ def celery_worker(redis_broker: str, tmp_path_factory: pytest.TempPathFactory
             time.sleep(0.3)
         yield proc
     finally:
-        _stop(proc)
+        stop(proc)
 
 
 @pytest.fixture
@@ -133,7 +126,7 @@ def process_group() -> Iterator[list[subprocess.Popen[bytes]]]:
     procs: list[subprocess.Popen[bytes]] = []
     yield procs
     for p in procs:
-        _stop(p)
+        stop(p)
 
 
 def wait_serving(base: str, log: Path, proc: subprocess.Popen[bytes] | None = None,
