@@ -11,7 +11,8 @@ from ctxcore.errors import ObjectiveError, SpecError
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.space import Box
 
-__all__ = ["KnownOptimumObjective", "Policy", "PolicyError", "PolicyPrediction", "policy_error"]
+__all__ = ["KnownOptimumObjective", "Policy", "PolicyError", "PolicyPrediction",
+           "normalized_regret", "policy_error"]
 
 
 class PolicyPrediction(Protocol):
@@ -43,6 +44,10 @@ class KnownOptimumObjective(Protocol):
         ...
 
 
+#: Contexts where ``max_z f - f*`` is below this are flat: every z is optimal, regret 0.
+FLAT_RANGE = 1e-12
+
+
 @dataclass(frozen=True)
 class PolicyError:
     """How far a policy is from the true optimum on held-out contexts.
@@ -55,6 +60,11 @@ class PolicyError:
     mean_regret : float
         Mean over contexts of ``f(clip(mu), theta) - f(z*, theta)`` (noise-free; >= 0 up to
         rounding for a minimized objective).
+    mean_normalized_regret, median_normalized_regret : float or None
+        Mean and median over contexts of ``(f(clip(mu)) - f*) / (max_z f - f*)``: 0 at the
+        optimum, 1 at the worst z of the box, so contexts where ``f`` barely depends on ``z``
+        weigh no more than others (0 where the range is below :data:`FLAT_RANGE`). ``None``
+        when the objective has no ``worst(theta)``.
     n_test : int
         Number of held-out contexts.
     """
@@ -63,6 +73,25 @@ class PolicyError:
     max_error: float
     mean_regret: float
     n_test: int
+    mean_normalized_regret: float | None = None
+    median_normalized_regret: float | None = None
+
+
+def normalized_regret(objective: KnownOptimumObjective, z: np.ndarray,
+                      theta: np.ndarray) -> np.ndarray:
+    """``(f(z, θ) - f*(θ)) / (max_z f(·, θ) - f*(θ))`` per row, noise-free, ``(n,)``.
+
+    ``objective`` needs ``worst(theta)`` (the maximum over the box) besides ``optimum`` and
+    ``noiseless``; ``z`` is clipped into the box first. Rows whose range is below
+    :data:`FLAT_RANGE` get 0 (every z is optimal there).
+    """
+    z = objective.variables.clip(np.atleast_2d(z))
+    theta = np.atleast_2d(theta)
+    f = np.asarray(objective.noiseless(z, theta), dtype=float)
+    best = np.asarray(objective.noiseless(objective.optimum(theta), theta), dtype=float)
+    span = np.asarray(objective.worst(theta), dtype=float) - best  # type: ignore[attr-defined]
+    flat = span < FLAT_RANGE
+    return np.where(flat, 0.0, (f - best) / np.where(flat, 1.0, span))
 
 
 def _resolve(objective: object) -> KnownOptimumObjective:
@@ -135,5 +164,10 @@ def policy_error(
     err = np.linalg.norm((mu - z_star) / obj.variables.width, axis=1)  # (n,)
     regret = (np.asarray(obj.noiseless(obj.variables.clip(mu), thetas), dtype=float)
               - np.asarray(obj.noiseless(z_star, thetas), dtype=float))  # (n,)
-    return PolicyError(mean_error=float(err.mean()), max_error=float(err.max()),
-                       mean_regret=float(regret.mean()), n_test=n_test)
+    nreg = (normalized_regret(obj, mu, thetas) if callable(getattr(obj, "worst", None))
+            else None)
+    return PolicyError(
+        mean_error=float(err.mean()), max_error=float(err.max()),
+        mean_regret=float(regret.mean()), n_test=n_test,
+        mean_normalized_regret=None if nreg is None else float(nreg.mean()),
+        median_normalized_regret=None if nreg is None else float(np.median(nreg)))

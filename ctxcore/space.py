@@ -105,6 +105,11 @@ class Box:
         slack = tol * self.width
         return np.all((x >= self.low - slack) & (x <= self.high + slack), axis=-1)
 
+    def corners(self) -> np.ndarray:
+        """The ``2^dim`` vertices of the box, ``(2^dim, dim)`` in actual units."""
+        bits = (np.arange(2 ** self.dim)[:, None] >> np.arange(self.dim)) & 1
+        return self.low + bits * self.width
+
     def clip(self, x: np.ndarray | Sequence[float]) -> np.ndarray:
         """Clip points into the box."""
         return np.clip(np.asarray(x, dtype=float), self.low, self.high)

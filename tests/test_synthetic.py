@@ -21,8 +21,8 @@ from ctxcore.objectives.synthetic import (
     make_smooth,
 )
 
-NAMES = ["synthetic.smooth", "synthetic.nonsmooth", "synthetic.discontinuous",
-         "synthetic.context4", "synthetic.quadratic1d"]
+NAMES = ["synthetic.smooth", "synthetic.nonsmooth", "synthetic.nonsmooth_reference",
+         "synthetic.discontinuous", "synthetic.context4", "synthetic.quadratic1d"]
 
 
 # -- independent references: the formulas written out again, evaluated on a grid ------------------
@@ -37,6 +37,10 @@ def ref_f(name, z, t):
         w1 = 1 / (1 + np.exp(-10 * (t[0] - 0.5)))
         w2 = 1 / (1 + np.exp(-10 * (t[1] + 0.5)))
         return w1 * (z**2).sum(-1) + w2 * ((z - t) ** 2).sum(-1)
+    if name == "synthetic.nonsmooth_reference":  # the reference code's Example 2
+        w1 = 1 / (1 + np.exp(-10 * (t[0] - 0.5)))
+        w2 = 1 / (1 + np.exp(-10 * (t[1] + 0.5)))
+        return (w1 * (z**2).sum(-1) + w2 * ((z - t) ** 2).sum(-1)) / (w1 + w2)
     if name == "synthetic.discontinuous":
         z1, z2 = z[..., 0], z[..., 1]
         return z1**3 + t[0] * z1**2 + z2**3 + t[1] * z2**2 + 10 * z1 * z2
@@ -51,6 +55,7 @@ def ref_f(name, z, t):
 BOUNDS = {  # (variable bounds, context bounds) as in the brief
     "synthetic.smooth": ([(-20, 10), (-10, 15), (0, 15)], [(0, 10), (4, 12)]),
     "synthetic.nonsmooth": ([(-5, 10), (0, 15)], [(-5, 5), (-10, 10)]),
+    "synthetic.nonsmooth_reference": ([(-5, 10), (0, 15)], [(-5, 5), (-10, 10)]),
     "synthetic.discontinuous": ([(-5, 5), (-5, 5)], [(-5, 10), (-8, 12)]),
     "synthetic.context4": ([(-5, 10), (0, 15)], [(-5, 5), (-3, 3), (-5, 5), (-3, 3)]),
     "synthetic.quadratic1d": ([(-1, 2)], [(0, 2)]),
@@ -112,6 +117,53 @@ def test_optimum_is_grid_minimum(name):
         near = np.all(np.abs(z - pts[k]) <= 2 * steps)
         tie = f_grid - f_opt <= 1e-3 * scale  # another basin as good as z (a jump point)
         assert near or tie, (t, z, pts[k], f_opt, f_grid)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_worst_is_grid_maximum(name):
+    """worst(θ) = max over the box, against a dense grid (which can only fall short of it)."""
+    obj = objectives.get(name).objective()
+    zb, _ = BOUNDS[name]
+    pts, steps = grid(zb)
+    rng = np.random.default_rng(5)
+    thetas = obj.contexts.from_unit(rng.random((10, obj.contexts.dim)))
+    worst = obj.worst(thetas)
+    assert worst.shape == (10,)
+    for t, w in zip(thetas, worst, strict=True):
+        g = float(ref_f(name, pts, t).max())
+        assert w >= g - 1e-9 * (1 + abs(g))
+        assert w - g <= 1e-6 * (1 + abs(g)) + 1e-3 * float(np.linalg.norm(steps)) * (1 + abs(g))
+
+
+def test_normalized_regret_against_grid():
+    """0 at the optimum, 1 at the box's worst point, the grid ratio in between; 0 where flat."""
+    from ctxcore.metrics import normalized_regret
+
+    name = "synthetic.nonsmooth_reference"
+    obj = objectives.get(name).objective()
+    pts, _ = grid(BOUNDS[name][0])
+    rng = np.random.default_rng(8)
+    t = obj.contexts.from_unit(rng.random(2))
+    vals = ref_f(name, pts, t)
+    z = obj.variables.from_unit(rng.random(2))
+    expected = (ref_f(name, z, t) - vals.min()) / (vals.max() - vals.min())
+    np.testing.assert_allclose(normalized_regret(obj, z[None], t[None]), [expected], rtol=1e-4)
+    np.testing.assert_allclose(normalized_regret(obj, obj.optimum(t)[None], t[None]), [0.0],
+                               atol=1e-12)
+    np.testing.assert_allclose(normalized_regret(obj, pts[np.argmax(vals)][None], t[None]),
+                               [1.0], rtol=1e-9)
+    # synthetic.nonsmooth where both weights underflow: f is flat to 1e-20, every z is optimal
+    flat = Nonsmooth()
+    t_flat = np.array([[-5.0, -10.0]])
+    assert flat.worst(t_flat)[0] - flat.noiseless(flat.optimum(t_flat), t_flat)[0] < 1e-12
+    assert normalized_regret(flat, np.array([[10.0, 15.0]]), t_flat)[0] == 0.0
+
+
+def test_nonsmooth_reference_defaults():
+    ref = objectives.get("synthetic.nonsmooth_reference").objective()
+    assert ref.noise_sd == 0.01
+    t = np.array([[-4.0, -9.0], [3.0, 2.0]])
+    np.testing.assert_allclose(ref.optimum(t), Nonsmooth().optimum(t), atol=1e-12)
 
 
 def test_optimum_single_context_shape():

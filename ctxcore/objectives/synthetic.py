@@ -14,13 +14,18 @@ name                     d_z   d_t   f(z, theta)
 ======================== ===== ===== ==========================================================
 synthetic.smooth         3     2     (z1-(2t1+3t2))^2 + (z2-(4t1-t2))^2 + (z3-t1 t2)^2
 synthetic.nonsmooth      2     2     w1 |z|^2 + w2 |z-t|^2, w1=s(10(t1-0.5)), w2=s(10(t2+0.5))
+synthetic.nonsmooth_ref  2     2     (w1 |z|^2 + w2 |z-t|^2) / (w1 + w2), noise sd 0.01 default
 synthetic.discontinuous  2     2     z1^3 + t1 z1^2 + z2^3 + t2 z2^2 + 10 z1 z2
 synthetic.context4       2     4     (z1-(2t1+3t2))^2 + (z2-(4t3-t4))^2 + (z1-z2)^2
 synthetic.quadratic1d    1     1     (z - (0.5 + 0.3 sin 3t))^2
 ======================== ===== ===== ==========================================================
 
-(``s`` is the logistic sigmoid.) The optima are exact: clipping for the separable convex ones,
-the best of the box's KKT candidates for the others (see each class).
+(``s`` is the logistic sigmoid; ``synthetic.nonsmooth_ref`` is registered as
+``synthetic.nonsmooth_reference``: the reference implementation's Example 2, normalized by
+``w1 + w2``.) The optima are exact: clipping for the separable convex ones, the best of the box's
+KKT candidates for the others (see each class). ``worst(theta)``, the maximum over the box that
+normalizes the regret (:func:`ctxcore.metrics.policy_error`), is exact too: a convex function's
+maximum over a box sits at a vertex, and the KKT candidates hold every local maximum as well.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ __all__ = [
     "Discontinuous",
     "NoiseParams",
     "Nonsmooth",
+    "NonsmoothReference",
     "Quadratic1D",
     "Smooth",
     "SyntheticObjective",
@@ -92,6 +98,13 @@ class SyntheticObjective:
     def _optimum(self, t: np.ndarray) -> np.ndarray:
         """Minimizers ``(n, d_z)`` over the variable box for contexts ``t`` of ``(n, d_t)``."""
         raise NotImplementedError
+
+    def _worst(self, t: np.ndarray) -> np.ndarray:
+        """Maxima ``(n,)`` of ``f`` over the variable box: at a vertex for a function convex in
+        ``z`` (every objective here but :class:`Discontinuous`, which overrides it)."""
+        corners = self.variables.corners()  # (2^d_z, d_z)
+        vals = self._f(corners[None, :, :], t[:, None, :])  # (n, 2^d_z)
+        return vals.max(axis=1)
 
     # -- public API ---------------------------------------------------------------------------
     def _as_rows(self, x: np.ndarray | Sequence[float], box: Box, what: str) -> np.ndarray:
@@ -164,6 +177,15 @@ class SyntheticObjective:
         out = self._optimum(np.atleast_2d(t))
         return out[0] if single else out
 
+    def worst(self, theta: np.ndarray | Sequence[float]) -> np.ndarray:
+        """The true maximum of ``f`` over the variable box, for ``(d_t,)`` or ``(n, d_t)``
+        contexts (a scalar array or ``(n,)``): ``worst - f(optimum)`` is the range that
+        normalizes the regret."""
+        t = self._as_rows(theta, self.contexts, "theta")
+        single = t.ndim == 1
+        out = self._worst(np.atleast_2d(t))
+        return out[0] if single else out
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(noise_sd={self.noise_sd:g})"
 
@@ -209,6 +231,26 @@ class Nonsmooth(SyntheticObjective):
         lw1, lw2 = self._log_weights(t)
         share = np.exp(_log_sigmoid(lw2 - lw1))
         return self.variables.clip(share[:, None] * t)
+
+
+class NonsmoothReference(Nonsmooth):
+    """The reference implementation's Example 2: ``(w1 |z|^2 + w2 |z - t|^2) / (w1 + w2)`` with
+    the weights of :class:`Nonsmooth` and noise sd 0.01 by default.
+
+    Dividing by ``w1 + w2`` keeps the range of ``f`` over ``z`` of order one where both weights
+    vanish (``t1 < 0.5`` and ``t2 < -0.5``), so ``z*`` is identifiable in every context; the
+    minimizer is that of :class:`Nonsmooth`.
+    """
+
+    name = "synthetic.nonsmooth_reference"
+
+    def __init__(self, noise_sd: float = 0.01) -> None:
+        super().__init__(noise_sd)
+
+    def _f(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+        lw1, lw2 = self._log_weights(t)
+        share = np.exp(_log_sigmoid(lw2 - lw1))  # w2 / (w1 + w2), finite where both underflow
+        return (1.0 - share) * np.sum(z**2, axis=-1) + share * np.sum((z - t) ** 2, axis=-1)
 
 
 class Discontinuous(SyntheticObjective):
@@ -266,6 +308,10 @@ class Discontinuous(SyntheticObjective):
         cands = self._candidates(t)
         vals = self._f(cands, t[:, None, :])
         return cands[np.arange(t.shape[0]), np.argmin(vals, axis=1)]
+
+    def _worst(self, t: np.ndarray) -> np.ndarray:
+        # the global maximum over the box is a KKT point of the same kind: one of the candidates
+        return self._f(self._candidates(t), t[:, None, :]).max(axis=1)
 
 
 class Context4(SyntheticObjective):
@@ -336,6 +382,19 @@ def make_smooth(noise_sd: float = 0.1) -> Smooth:
 def make_nonsmooth(noise_sd: float = 0.1) -> Nonsmooth:
     """Build :class:`Nonsmooth` with observation noise sd ``noise_sd``."""
     return Nonsmooth(noise_sd)
+
+
+class ReferenceNoiseParams(NoiseParams):
+    """:class:`NoiseParams` with the reference implementation's noise sd 0.01."""
+
+    noise_sd: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.01
+
+
+@register("synthetic.nonsmooth_reference", params_model=ReferenceNoiseParams,
+          description=_DESC + "the reference code's Example 2: nonsmooth normalized by w1 + w2")
+def make_nonsmooth_reference(noise_sd: float = 0.01) -> NonsmoothReference:
+    """Build :class:`NonsmoothReference` with observation noise sd ``noise_sd``."""
+    return NonsmoothReference(noise_sd)
 
 
 @register("synthetic.discontinuous", params_model=NoiseParams,
