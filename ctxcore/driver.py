@@ -9,11 +9,13 @@ Both paths ask exactly the points the uninterrupted study would.
 Sequence of a study (``J`` outer iterations, ``K`` inner iterations, ``n₀`` initial points):
 
 * outer ``j``: context ``θ_j`` — a scrambled Sobol point for ``j < outer.initial``, then
-  ``argmax log det Σ_s(θ)`` (or ``trace``, ``random``, ``grid``);
-* inner ``k``: for the first context, ``n₀`` Sobol points in z; then ``K`` UCB steps
-  ``z = argmax μ_o + (β·decay^k)^½ σ_o`` with θ fixed, refitting ``GP_o`` after each value;
-* end of the inner loop: ``z*_j = argmax_z μ_o(z, θ_j)`` (or the best observed), ``GP_s`` is
-  refitted on ``(θ, z*)`` and a new policy version is published.
+  ``argmax log det Σ_s(θ)`` (or ``trace``, ``ipv``, ``random``, ``grid``);
+* inner ``k``: for the first context, ``n₀`` Sobol points in z; then ``K`` acquisition steps
+  with θ fixed — UCB ``z = argmax μ_o + β_k^½ σ_o`` (``β_k = β·decay^k`` or CGP-UCB's
+  schedule) or log noisy EI — refitting ``GP_o`` after each value;
+* end of the inner loop: ``z*_j = argmax_z μ_o(z, θ_j)`` (or the best observed, or the evaluated
+  z with the best posterior mean), ``GP_s`` is refitted on ``(θ, z*)`` and a new policy version
+  is published.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class Request:
     theta: tuple[float, ...]
     z: tuple[float, ...]
     seeds: tuple[int, ...]
-    kind: str  # "sobol" or "ucb"
+    kind: str  # "sobol", "ucb" or "qlognei"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -57,10 +59,12 @@ class Request:
 
 @dataclass(frozen=True)
 class Observation:
-    """A told request: its value ``J`` (user's sense), or ``None`` when the evaluation failed."""
+    """A told request: its value ``J`` (user's sense), or ``None`` when the evaluation failed,
+    and the variance of that value (its mean over runs) when it is known."""
 
     request: Request
     value: float | None
+    variance: float | None = None
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,9 @@ class Solution:
     outer: int
     theta: tuple[float, ...]
     z: tuple[float, ...]
+    #: the noise variance of z* per variable (unit cube) with ``solution_model.noise:
+    #: argmax_spread``, else None
+    z_var: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -99,9 +106,10 @@ class StudyDriver:
         sg = spec.surrogate
         self.surrogate = Surrogate(self.variables, self.contexts, kernel=sg.kernel,
                                    max_points=sg.max_points, replacement=sg.replacement,
-                                   warp=sg.warp)
+                                   warp=sg.warp, noise=sg.noise)
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
+                                            outputs=sm.outputs, noise=sm.noise,
                                             dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr)
         self.history: list[Observation] = []
         self.solutions: list[Solution] = []
@@ -166,17 +174,30 @@ class StudyDriver:
             kind = "sobol"
         else:
             inner = self.spec.inner
-            beta = inner.beta * inner.beta_decay ** (k - n0)
-            z = self.surrogate.ucb_argmax(theta, beta, seed=derive(self.spec.seed, "ucb", j, k))
-            kind = "ucb"
+            seed = derive(self.spec.seed, "ucb", j, k)
+            if inner.acquisition == "qlognei":
+                z = self.surrogate.nei_argmax(theta, seed=seed)
+            else:
+                z = self.surrogate.ucb_argmax(theta, self._beta(k - n0), seed=seed)
+            kind = inner.acquisition
         return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), self._seeds(j, k),
                        kind)
+
+    def _beta(self, step: int) -> float:
+        """UCB's β at acquisition step ``step`` of the current inner loop (0-based)."""
+        inner = self.spec.inner
+        if inner.beta_schedule == "cgp_ucb":
+            # Krause & Ong 2011 (after Srinivas et al. 2010, Thm. 2): t = evaluations so far
+            t = self.surrogate.n + 1
+            d = self.variables.dim + self.contexts.dim
+            return 2.0 * math.log(t ** (d / 2.0 + 2.0) * math.pi ** 2 / (3.0 * inner.beta_delta))
+        return inner.beta * inner.beta_decay ** step
 
     def _next_context(self, j: int) -> np.ndarray:
         outer = self.spec.outer
         if j < outer.initial:
             return self.contexts.from_unit(self._sobol_ctx[j])
-        if outer.sampling in ("logdet", "trace"):
+        if outer.sampling in ("logdet", "trace", "ipv"):
             return self.solution_model.next_context(outer.sampling,
                                                     seed=derive(self.spec.seed, "outer", j))
         if outer.sampling == "random":
@@ -197,23 +218,31 @@ class StudyDriver:
         return self.contexts.from_unit(grid[int(np.argmax(dist))])
 
     # -- tell ------------------------------------------------------------------------------
-    def tell(self, request: Request, value: float | None) -> TellResult:
+    def tell(self, request: Request, value: float | None,
+             variance: float | None = None) -> TellResult:
         """Record the value of the pending request (``None``: the evaluation failed and its
-        point is skipped, never fed to the surrogate). Refits ``GP_o``; at the end of an inner
-        loop computes ``z*``, refits ``GP_s`` and publishes a new policy."""
+        point is skipped, never fed to the surrogate) and the variance of that value (the
+        variance of a mean over runs; required with ``surrogate.noise: known``). Refits
+        ``GP_o``; at the end of an inner loop computes ``z*``, refits ``GP_s`` and publishes a
+        new policy."""
         if self._pending is None or request != self._pending:
             raise StudyStateError(
                 f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
                 f"awaits {self._describe_pending()}")
         if value is not None and not math.isfinite(value):
             raise StudyStateError(f"value {value} is not finite; tell None for a failed evaluation")
-        self._record(request, value)
+        if value is not None and self.spec.surrogate.noise == "known" and (
+                variance is None or not math.isfinite(variance) or variance < 0):
+            raise StudyStateError(
+                f"surrogate.noise is 'known' but the variance told is {variance}; tell the "
+                "variance of the value's mean over its runs (ctxcore.executors.value_variance)")
+        self._record(request, value, variance)
         if value is not None:
             self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
                                       request.inner))
         solution = None
         if self._inner >= self.inner_total(self._outer):
-            solution = self._finish_outer(z_star=None)
+            solution = self._finish_outer(restored=None)
         return TellResult(solution=solution,
                           policy_version=self.policy_version if solution else None,
                           checkpoint=self.checkpoint())
@@ -223,26 +252,36 @@ class StudyDriver:
             return "no tell (call ask first)" if not self.done else "nothing (it is complete)"
         return f"(outer {self._pending.outer}, inner {self._pending.inner})"
 
-    def _record(self, request: Request, value: float | None) -> None:
+    def _record(self, request: Request, value: float | None,
+                variance: float | None = None) -> None:
         """Apply a told value to the data (no fitting)."""
-        self.history.append(Observation(request, value))
+        self.history.append(Observation(request, value, variance))
         if request.kind == "sobol":
             self._sobol_used += 1
         if value is not None:
+            known = self.spec.surrogate.noise == "known"
             self.surrogate.add(np.array(request.z), np.array(request.theta),
-                               self.spec.sign * value, request.outer)
+                               self.spec.sign * value, request.outer,
+                               yvar=variance if known else None)
         self._inner += 1
         self._pending = None
 
-    def _finish_outer(self, z_star: np.ndarray | None) -> Solution:
+    def _finish_outer(self, restored: Solution | None) -> Solution:
         j = self._outer
         theta = self._theta
         assert theta is not None
-        if z_star is None:
+        if restored is None:
             z_star = self._solve_inner(j, theta)
-        sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)))
+            z_var = None
+            if self.spec.solution_model.noise == "argmax_spread":
+                z_var = tuple(map(float, self.surrogate.argmax_spread(
+                    theta, j, seed=derive(self.spec.seed, "z-star-spread", j))))
+            sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)), z_var)
+        else:
+            sol = restored
         self.solutions.append(sol)
-        self.solution_model.add(theta, z_star)
+        self.solution_model.add(theta, np.array(sol.z),
+                                None if sol.z_var is None else np.array(sol.z_var))
         if self._fitting:
             self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
             self._publish()
@@ -256,8 +295,12 @@ class StudyDriver:
             raise StudyStateError(
                 "every evaluation so far failed, so the surrogate has no data; check the "
                 "objective (see the evaluations' errors)")
-        if self.spec.inner.returns == "best_observed" and j in self.surrogate.outer:
-            return self.surrogate.best_observed(j)
+        returns = self.spec.inner.returns
+        if j in self.surrogate.outer:  # else every point of this context failed or was evicted
+            if returns == "best_observed":
+                return self.surrogate.best_observed(j)
+            if returns == "best_evaluated_mean":
+                return self.surrogate.best_evaluated_mean(j)
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
 
     def _publish(self) -> None:
@@ -291,14 +334,15 @@ class StudyDriver:
         if checkpoint is None:
             for obs in observations:
                 driver._check_matches(driver.ask(), obs.request)
-                driver.tell(driver.ask(), obs.value)  # type: ignore[arg-type]
+                driver.tell(driver.ask(), obs.value, obs.variance)  # type: ignore[arg-type]
             return driver
         if checkpoint.get("format") != CHECKPOINT_FORMAT or \
                 checkpoint.get("n_told") != len(observations):
             raise StudyStateError(
                 f"checkpoint is for {checkpoint.get('n_told')} told values, got "
                 f"{len(observations)}; restore without a checkpoint to replay every fit")
-        solutions = [Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]))
+        solutions = [Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]),
+                              None if s.get("z_var") is None else tuple(s["z_var"]))
                      for s in checkpoint["solutions"]]
         driver._fitting = False
         for obs in observations:
@@ -309,9 +353,9 @@ class StudyDriver:
                     f"{driver.position}")
             if driver._theta is None:
                 driver._theta = np.array(req.theta)
-            driver._record(req, obs.value)
+            driver._record(req, obs.value, obs.variance)
             if driver._inner >= driver.inner_total(driver._outer):
-                driver._finish_outer(np.array(solutions[driver._outer].z))
+                driver._finish_outer(solutions[driver._outer])
         driver._fitting = True
         driver.surrogate.load(checkpoint["surrogate"])
         driver.solution_model.load(checkpoint["solution_model"])

@@ -207,7 +207,8 @@ class SurrogateMean:
         with torch.no_grad(), exact():
             X = model.train_inputs[0]
             K = model.covar_module(X).to_dense().numpy()
-            noise = float(model.likelihood.noise.reshape(-1)[0])
+            # one learned variance, or one per point (surrogate.noise: known)
+            noise = np.broadcast_to(model.likelihood.noise.reshape(-1).numpy(), X.shape[:1])
             y = model.train_targets.numpy()
             c = float(model.mean_module.constant)
             kz, kt = model.covar_module.base_kernel.kernels
@@ -217,7 +218,7 @@ class SurrogateMean:
             tf = model.outcome_transform
             self._y_mean = float(tf.means.reshape(-1)[0])
             self._y_std = float(tf.stdvs.reshape(-1)[0])
-        L = np.linalg.cholesky(K + noise * np.eye(len(K)))
+        L = np.linalg.cholesky(K + np.diag(noise))
         self._alpha = s2 * np.linalg.solve(L.T, np.linalg.solve(L, y - c))
         self._c = c
         self._Z = X.numpy()[:, : self.dz].copy()

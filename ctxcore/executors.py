@@ -56,6 +56,29 @@ def aggregate(runs: Sequence[RunResult]) -> float:
     return float(np.mean([r["value"] for r in runs]))
 
 
+def summarize_runs(runs: Sequence[RunResult]) -> dict[str, dict[str, float]]:
+    """``{metric: {"mean", "min", "max"[, "sd"]}}`` over the runs of an evaluation, in seed
+    order; ``sd`` (sample standard deviation) when at least two runs carry the metric."""
+    out = {}
+    for key in sorted({k for r in runs for k in r}):
+        vals = np.array([r[key] for r in runs if key in r], float)
+        stats = {"mean": float(vals.mean()), "min": float(vals.min()), "max": float(vals.max())}
+        if len(vals) >= 2:
+            stats["sd"] = float(vals.std(ddof=1))
+        out[key] = stats
+    return out
+
+
+def value_variance(summary: dict[str, dict[str, float]] | None, n_runs: int) -> float | None:
+    """The variance of ``J`` (a mean of ``n_runs`` values): ``sd² / n_runs`` from the summary of
+    :func:`summarize_runs`, or ``None`` with fewer than two runs. Computed from the stored ``sd``
+    alone, so a study restored from its stored summaries tells exactly the same variances."""
+    if summary is None or "sd" not in summary.get("value", {}) or n_runs < 2:
+        return None
+    sd = summary["value"]["sd"]
+    return sd * sd / n_runs
+
+
 class Executor(ABC):
     """Runs batches of seeds for one ``(z, θ)``, possibly in parallel.
 

@@ -38,6 +38,12 @@ class Prediction:
     in_domain: np.ndarray | bool
 
 
+def _scaled_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distances between the rows of ``a (..., n, d)`` and ``b (..., m, d)``."""
+    diff = a[..., :, None, :] - b[..., None, :, :]
+    return np.sqrt(np.maximum(np.einsum("...ijk,...ijk->...ij", diff, diff), 0.0))
+
+
 def _kernel_values(kind: str, d: np.ndarray) -> np.ndarray:
     """Stationary kernel of scaled distances ``d``."""
     if kind == "matern32":
@@ -72,9 +78,16 @@ class Policy:
         self._kind = "rbf" if k["type"] == "dkl" else k["type"]
         self._layers = [(np.asarray(layer["weight"], float), np.asarray(layer["bias"], float))
                         for layer in k.get("layers", [])]
-        self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float).reshape(-1)
         self._B = np.asarray(artifact["B"], float)
-        self._Xf = self._features(np.asarray(artifact["train_x"], float)) * self._inv_ls
+        self._independent = artifact.get("model") == "independent"
+        x = np.asarray(artifact["train_x"], float)
+        if self._independent:  # one GP per output: (Q, d) lengthscales, (Q, N, N) factors
+            self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float)
+            self._Xf = x[None, :, :] * self._inv_ls[:, None, :]
+            self._s = np.diagonal(self._B).copy()
+        else:
+            self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float).reshape(-1)
+            self._Xf = self._features(x) * self._inv_ls
         self._W = np.asarray(artifact["weights"], float)
         self._Linv = np.asarray(artifact["chol_inv"], float)
         self._m = np.asarray(artifact["mean_constant"], float)
@@ -98,6 +111,15 @@ class Policy:
         d = np.sqrt(np.maximum(np.einsum("nij,nij->ni", diff, diff), 0.0))
         return _kernel_values(self._kind, d)
 
+    def _predict_independent(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``(n, Q)`` and covariance ``(n, Q, Q)`` (diagonal) of independent outputs."""
+        f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
+        ks = _kernel_values(self._kind, _scaled_distances(f, self._Xf)) * self._s[:, None, None]
+        mean = self._loc + (self._m + np.einsum("qnj,jq->nq", ks, self._W)) * self._scale
+        v = np.einsum("qij,qnj->nqi", self._Linv, ks)
+        var = np.maximum(self._s - np.einsum("nqi,nqi->nq", v, v), 0.0)
+        return mean, np.einsum("nq,qr->nqr", var, np.eye(self._q)) * self._cov_scale
+
     def predict(self, theta: np.ndarray | list[float], clip: bool = True) -> Prediction:
         """Mean, standard deviation and covariance of ``z*`` at ``θ``.
 
@@ -118,12 +140,15 @@ class Policy:
         if not np.all(np.isfinite(T)):
             raise SpecError("context values must be finite numbers")
         u = (T - self.contexts.low) / self.contexts.width
-        ks = self._k_star(u)  # (n, N)
-        mean = self._loc + (self._m + ks @ self._W) * self._scale
-        # (k*⊗B)ᵀ, data-major, for each context: (n, N·Q, Q)
-        kb = (ks[:, :, None, None] * self._B).reshape(len(T), -1, self._q)
-        v = self._Linv @ kb
-        cov = (self._B - np.swapaxes(v, 1, 2) @ v) * self._cov_scale
+        if self._independent:
+            mean, cov = self._predict_independent(u)
+        else:
+            ks = self._k_star(u)  # (n, N)
+            mean = self._loc + (self._m + ks @ self._W) * self._scale
+            # (k*⊗B)ᵀ, data-major, for each context: (n, N·Q, Q)
+            kb = (ks[:, :, None, None] * self._B).reshape(len(T), -1, self._q)
+            v = self._Linv @ kb
+            cov = (self._B - np.swapaxes(v, 1, 2) @ v) * self._cov_scale
         std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
         if clip:
             mean = np.clip(mean, self.variables.low, self.variables.high)
@@ -174,6 +199,8 @@ def export_solution_model(sm: SolutionModel, *, version: int = 0,
     from ctxcore.models.kernels import DeepKernel
 
     model = sm.model
+    if isinstance(model, SingleTaskGP) and (model.num_outputs > 1 or sm.noise != "learned"):
+        return _export_independent(sm, version=version, study_id=study_id)
     with torch.no_grad():
         if isinstance(model, SingleTaskGP):
             data_k = model.covar_module.base_kernel
@@ -221,3 +248,43 @@ def export_solution_model(sm: SolutionModel, *, version: int = 0,
         "variables": sm.variables.from_unit(np.array(sm.zs)).tolist(),
     }
     return art
+
+
+def _export_independent(sm: SolutionModel, *, version: int,
+                        study_id: str | None) -> dict[str, Any]:
+    """The artifact of independent outputs: per output ``q`` its lengthscales, outputscale
+    ``s_q`` (the diagonal of ``B``), noise, weights ``(s_q K_q + σ_q² I)⁻¹ (y_q − m_q)`` and
+    the inverse Cholesky factor of that matrix, computed in numpy from the hyperparameters."""
+    import torch
+
+    model = sm.model
+    with torch.no_grad():
+        ls = model.covar_module.base_kernel.lengthscale.reshape(sm.q, -1).numpy()
+        s = model.covar_module.outputscale.reshape(-1).numpy()
+        X = model.train_inputs[0]
+        X = (X[0] if X.dim() == 3 else X).numpy()  # Q copies of the contexts, or one
+        # learned (one per output) or given (one per solution and output)
+        noise = np.broadcast_to(model.likelihood.noise.reshape(sm.q, -1).numpy(),
+                                (sm.q, len(X)))
+        means = model.mean_module.constant.reshape(-1).numpy()
+        Y = model.train_targets.reshape(sm.q, -1).numpy()
+        tf = model.outcome_transform
+        y_mean = tf.means.reshape(-1).numpy()
+        y_std = tf.stdvs.reshape(-1).numpy()
+    f = X[None, :, :] / ls[:, None, :]
+    K = _kernel_values(sm.kernel, _scaled_distances(f, f)) * s[:, None, None]
+    A = K + noise[:, :, None] * np.eye(len(X))
+    Linv = np.linalg.inv(np.linalg.cholesky(A))
+    alpha = np.einsum("qji,qjk,qk->qi", Linv, Linv, Y - means[:, None])
+    return {
+        "format": FORMAT, "study_id": study_id, "version": version,
+        "contexts": sm.contexts.to_list(), "variables": sm.variables.to_list(),
+        "model": "independent", "kernel": {"type": sm.kernel, "lengthscale": ls.tolist()},
+        "B": np.diag(s).tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
+        "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
+        "weights": alpha.T.tolist(), "chol_inv": Linv.tolist(),
+        "solutions": {
+            "contexts": sm.contexts.from_unit(np.array(sm.thetas)).tolist(),
+            "variables": sm.variables.from_unit(np.array(sm.zs)).tolist(),
+        },
+    }

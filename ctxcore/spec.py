@@ -51,7 +51,10 @@ class OuterSpec(_Model):
 
     iterations: Annotated[int, Field(ge=1, le=MAX_OUTER_ITERATIONS)] = 30
     initial: Annotated[int, Field(ge=1, le=MAX_OUTER_ITERATIONS)] = 5
-    sampling: Literal["logdet", "trace", "random", "grid"] = "logdet"
+    #: ``ipv``: the context whose solution most reduces GP_s's variance integrated over
+    #: ``context_distribution`` (needs ``solution_model.outputs: independent`` when d_z > 1).
+    sampling: Literal["logdet", "trace", "ipv", "random", "grid"] = "logdet"
+    context_distribution: Literal["uniform"] = "uniform"
 
     @model_validator(mode="after")
     def _initial_le_iterations(self) -> OuterSpec:
@@ -65,10 +68,21 @@ class InnerSpec(_Model):
 
     iterations: Annotated[int, Field(ge=1, le=MAX_INNER_ITERATIONS)] = 30
     initial: Annotated[int, Field(ge=1, le=MAX_INNER_ITERATIONS)] = 5
-    acquisition: Literal["ucb"] = "ucb"
+    #: ``ucb``: ``μ + β^½ σ`` (paper eq. 6); ``qlognei``: BoTorch's log noisy expected
+    #: improvement over every evaluated z, placed at the current context.
+    acquisition: Literal["ucb", "qlognei"] = "ucb"
     beta: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = 100.0
     beta_decay: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 1.0
-    returns: Literal["posterior_mean", "best_observed"] = "posterior_mean"
+    #: ``decay``: ``β · beta_decay^k`` (constant with the default decay 1); ``cgp_ucb``: the
+    #: schedule of Krause & Ong 2011, ``β_t = 2 log(t^(d/2+2) π² / (3 δ))``, ``t`` the number of
+    #: evaluations so far, ``d = d_z + d_θ``, ``δ = beta_delta`` (``beta`` is then unused).
+    beta_schedule: Literal["decay", "cgp_ucb"] = "decay"
+    beta_delta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.1
+    #: what ``z*`` is at the end of an inner loop: ``posterior_mean`` ``argmax_z μ_o`` (the
+    #: paper's; a point never evaluated), ``best_observed`` (the reference code's; the winner's
+    #: curse under noise), ``best_evaluated_mean`` (the evaluated z of this context with the best
+    #: posterior mean, Ax's rule under noise).
+    returns: Literal["posterior_mean", "best_observed", "best_evaluated_mean"] = "posterior_mean"
 
 
 class SurrogateSpec(_Model):
@@ -79,12 +93,24 @@ class SurrogateSpec(_Model):
     replacement: Literal["fifo", "density"] = "fifo"
     #: ``bilog`` models ``sign(y)·log(1+|y|)`` instead of ``y`` (monotone: same argmax).
     warp: Literal["none", "bilog"] = "none"
+    #: ``learned``: one Gaussian noise variance fitted with the kernel; ``known``: each
+    #: evaluation's own variance of the mean, ``sd²/simulations`` over its runs, given to the GP
+    #: as fixed heteroscedastic noise (needs ``objective.simulations >= 2``).
+    noise: Literal["learned", "known"] = "learned"
 
 
 class SolutionModelSpec(_Model):
     """The solution model ``GP_s(θ) → z*``; ``dkl`` trains an MLP feature map with Adam."""
 
     kernel: Literal["matern32", "rbf", "dkl"] = "matern32"
+    #: several variables: ``icm`` (paper eq. 2, one data kernel shared by every output) or
+    #: ``independent`` (one GP per output, each with its own lengthscales; not with ``dkl``)
+    outputs: Literal["icm", "independent"] = "icm"
+    #: ``learned``: one noise variance per output, fitted; ``argmax_spread``: each solution's
+    #: own noise, the spread of ``argmax_z`` over posterior draws of GP_o at its context, so
+    #: that a context where z* is not identifiable does not drag the policy (needs independent
+    #: outputs or one variable)
+    noise: Literal["learned", "argmax_spread"] = "learned"
     dkl_steps: Annotated[int, Field(ge=1, le=20_000)] = 300
     dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01
 
@@ -118,6 +144,26 @@ class StudySpec(_Model):
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ValueError(f"duplicate dimension names across contexts and variables: {dup}")
+        return self
+
+    @model_validator(mode="after")
+    def _compatible_options(self) -> StudySpec:
+        sm = self.solution_model
+        if sm.outputs == "independent" and sm.kernel == "dkl":
+            raise ValueError("solution_model.outputs 'independent' does not go with kernel "
+                             "'dkl' (a deep kernel is shared by every output): use outputs "
+                             "'icm' or kernel 'matern32'/'rbf'")
+        if sm.noise == "argmax_spread" and (sm.kernel == "dkl" or (
+                len(self.variables) > 1 and sm.outputs == "icm")):
+            raise ValueError("solution_model.noise 'argmax_spread' needs solution_model.outputs "
+                             "'independent' (or one variable) and a matern32/rbf kernel")
+        if self.outer.sampling == "ipv" and len(self.variables) > 1 and sm.outputs == "icm":
+            raise ValueError("outer.sampling 'ipv' with several variables needs "
+                             "solution_model.outputs 'independent' (the ICM model cannot be "
+                             "conditioned on a fantasy solution)")
+        if self.surrogate.noise == "known" and self.objective.simulations < 2:
+            raise ValueError("surrogate.noise 'known' estimates each evaluation's noise from "
+                             "its runs: it needs objective.simulations >= 2 (or use 'learned')")
         return self
 
     @property

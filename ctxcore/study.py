@@ -9,7 +9,15 @@ from typing import Any
 
 from ctxcore.driver import Request, Solution, StudyDriver
 from ctxcore.errors import ObjectiveError, StudyStateError
-from ctxcore.executors import Executor, InProcessExecutor, ObjectiveLike, RunResult, aggregate
+from ctxcore.executors import (
+    Executor,
+    InProcessExecutor,
+    ObjectiveLike,
+    RunResult,
+    aggregate,
+    summarize_runs,
+    value_variance,
+)
 from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
@@ -26,6 +34,11 @@ class Evaluation:
     status: str  # "done" or "failed"
     error: str | None
     seconds: float
+
+    @property
+    def variance(self) -> float | None:
+        """The variance of ``value`` as a mean over its runs (``None`` below two runs)."""
+        return value_variance(summarize_runs(self.runs), len(self.runs)) if self.runs else None
 
     @property
     def outer(self) -> int:
@@ -102,7 +115,7 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
     t0 = time.perf_counter()
     while (req := driver.ask()) is not None:
         ev = evaluate_request(executor, fn, req, spec.objective.batch_size)
-        driver.tell(req, ev.value)
+        driver.tell(req, ev.value, ev.variance)
         evaluations.append(ev)
         if progress is not None:
             progress(driver, ev)

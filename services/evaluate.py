@@ -65,14 +65,12 @@ class Inputs:
 def study_surrogate(store: Any, study_id: str, spec: Any) -> dict[str, Any] | None:
     """The final surrogate of a study (``Surrogate.to_dict()``), rebuilt without refitting from
     the told evaluations and the checkpoint stored with the last one (``StudyDriver.restore``)."""
-    from ctxcore.driver import Observation, Request, StudyDriver
+    from ctxcore.driver import StudyDriver
 
-    told = store.told_evaluations(study_id)
-    if not told or told[-1].checkpoint is None:
+    obs, checkpoint = store.told_observations(study_id)
+    if not obs or checkpoint is None:
         return None
-    obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
-                               e.kind), e.value) for e in told]
-    driver = StudyDriver.restore(spec, obs, told[-1].checkpoint, study_id=study_id)
+    driver = StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
     return driver.surrogate.to_dict()
 
 

@@ -75,6 +75,15 @@ BAD_SPECS = [
     ("simulations of the wrong type", _spec(objective={"name": "synthetic.quadratic1d",
                                                        "simulations": "many"}),
      "objective.simulations", "integer"),
+    ("ipv with the ICM model", _spec(variables=_dims(2, "v"),
+                                     outer={"iterations": 3, "initial": 1, "sampling": "ipv"}),
+     "spec", "outer.sampling 'ipv' with several variables needs solution_model.outputs"),
+    ("known noise from one run", _spec(surrogate={"noise": "known"},
+                                       objective={"name": "synthetic.quadratic1d",
+                                                  "simulations": 1}),
+     "spec", "objective.simulations >= 2"),
+    ("CGP-UCB delta outside (0, 1)", _spec(inner={"iterations": 2, "beta_delta": 1.5}),
+     "inner.beta_delta", "less than 1"),
 ]
 
 

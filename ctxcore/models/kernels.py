@@ -23,12 +23,14 @@ def _lengthscale_prior(total_dims: int) -> LogNormalPrior:
 
 
 def base_kernel(
-    name: str, dims: Sequence[int] | None, n_dims: int, total_dims: int | None = None
+    name: str, dims: Sequence[int] | None, n_dims: int, total_dims: int | None = None,
+    batch_shape: torch.Size = torch.Size(),
 ) -> Kernel:
-    """An unscaled ARD kernel ``matern32 | matern52 | rbf`` over ``dims`` (all dims when None)."""
+    """An unscaled ARD kernel ``matern32 | matern52 | rbf`` over ``dims`` (all dims when None);
+    ``batch_shape`` gives independent hyperparameters per batch member (one per output)."""
     total = total_dims or n_dims
     kwargs = {
-        "ard_num_dims": n_dims,
+        "ard_num_dims": n_dims, "batch_shape": batch_shape,
         "active_dims": None if dims is None else tuple(dims),
         "lengthscale_prior": _lengthscale_prior(total),
         "lengthscale_constraint": GreaterThan(2.5e-2, transform=None,
@@ -43,14 +45,15 @@ def base_kernel(
     raise ValueError(f"unknown kernel {name!r}; choose one of {KERNEL_NAMES}")
 
 
-def scaled(kernel: Kernel) -> ScaleKernel:
+def scaled(kernel: Kernel, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:
     """``s² · kernel`` with ``s² ≥ 0.05`` (outputs are standardized, so ``s² ≈ 1`` is typical).
 
     Without a floor a fit on near-constant data drives ``s²`` to ~1e-11 through the softplus,
     where its gradient vanishes, and every warm-started fit after it stays stuck there.
     """
-    return ScaleKernel(kernel, outputscale_constraint=GreaterThan(0.05, transform=None,
-                                                                  initial_value=1.0))
+    return ScaleKernel(kernel, batch_shape=batch_shape,
+                       outputscale_constraint=GreaterThan(0.05, transform=None,
+                                                          initial_value=1.0))
 
 
 def product_kernel(name: str, d_z: int, d_theta: int) -> ScaleKernel:

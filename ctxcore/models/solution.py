@@ -1,11 +1,14 @@
 """The solution model ``GP_s(θ) → z*`` and the context-sampling criteria (paper §III-C).
 
-One output: a ``SingleTaskGP``. Several outputs: BoTorch's ``KroneckerMultiTaskGP``, the ICM
-kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)`` of full rank, learned, and a
-learned noise variance per output (eq. 3 has one shared ``σ_n²``; outputs of different
-precision are common, e.g. one controller weight pinned down and another barely identifiable).
-The base kernel ``K`` is Matérn 3/2, RBF, or a deep kernel
-(an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with Adam).
+One output: a ``SingleTaskGP``. Several outputs, ``outputs="icm"`` (the paper's): BoTorch's
+``KroneckerMultiTaskGP``, the ICM kernel ``B ⊗ K`` (paper eq. 2–3) with ``B = W Wᵀ + diag(v)``
+of full rank, learned, and a learned noise variance per output (eq. 3 has one shared ``σ_n²``;
+outputs of different precision are common, e.g. one controller weight pinned down and another
+barely identifiable). ``outputs="independent"``: a batched ``SingleTaskGP``, one GP per output
+with its own lengthscales, outputscale and noise (the ICM shares one data kernel ``K``, so one
+output's lengthscale is forced on the others). The base kernel ``K`` is Matérn 3/2, RBF, or a
+deep kernel (an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with
+Adam; ICM only).
 
 Inputs are the contexts normalized to the unit cube; outputs are ``z*`` normalized to the unit
 cube of the variables, then standardized per output.
@@ -41,11 +44,22 @@ from ctxcore.models.common import (
     set_params,
 )
 from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
-from ctxcore.seeding import torch_seed
+from ctxcore.seeding import sobol, torch_seed
 from ctxcore.space import Box
 
 #: Jitter added to predictive covariances before taking their log-determinant.
 LOGDET_JITTER = 1e-10
+
+#: Floor of a solution's noise variance with ``noise="argmax_spread"`` (unit cube units²).
+SOLUTION_NOISE_FLOOR = 1e-6
+
+#: Sobol points over the context box that integrate the posterior variance (``ipv``).
+IPV_MC_POINTS = 512
+
+
+def is_independent(model: Model) -> bool:
+    """A batched ``SingleTaskGP`` of several outputs: one independent GP per output."""
+    return isinstance(model, SingleTaskGP) and model.num_outputs > 1
 
 
 def joint_covariance(model: Model, X: Tensor) -> Tensor:
@@ -61,6 +75,10 @@ def joint_covariance(model: Model, X: Tensor) -> Tensor:
     """
     # GPyTorch's exact prediction of the latent f (not ``model.posterior``: the Kronecker
     # posterior of KroneckerMultiTaskGP drops the cross-output covariance at a test point).
+    if is_independent(model):  # batch of Q GPs: X gets the output batch dim, cov is diagonal
+        with exact():
+            var = model(X.unsqueeze(-3)).variance  # b x Q x 1
+        return torch.diag_embed(var.squeeze(-1))
     with exact():
         mvn = model(X)
     cov = mvn.covariance_matrix
@@ -69,10 +87,11 @@ def joint_covariance(model: Model, X: Tensor) -> Tensor:
 
 
 def observation_noise(model: Model) -> Tensor:
-    """The ``Q`` per-output noise variances of a solution model (standardized units)."""
+    """The ``Q`` per-output noise variances of a new solution (standardized units): the
+    learned ones, or the mean of the per-solution noises given to the model."""
     lik = model.likelihood
     noise = lik.task_noises if hasattr(lik, "task_noises") else lik.noise
-    return noise.reshape(-1)
+    return noise.reshape(model.num_outputs, -1).mean(-1)
 
 
 class PosteriorLogDet(AcquisitionFunction):
@@ -98,18 +117,79 @@ class PosteriorTrace(AcquisitionFunction):
         return joint_covariance(self.model, X).diagonal(dim1=-2, dim2=-1).sum(-1)
 
 
+class PosteriorIPV(AcquisitionFunction):
+    """``−∫ tr Σ_s(θ' | data ∪ {θ}) dp(θ')``: the negative integrated posterior variance of
+    ``GP_s`` once a solution at θ is added, the outputs' variances summed in standardized units,
+    the integral a mean over ``mc_points`` (the context distribution).
+
+    Unlike log-det and trace, it values a context by how much it teaches the policy *elsewhere*,
+    so it does not chase the boundary. Written by hand rather than with BoTorch's
+    ``qNegIntegratedPosteriorVariance``, which fantasizes a model per candidate and, for several
+    outputs, evaluates the integration points one at a time (18 s per outer step measured
+    here); a GP's variance after one more observation is the exact rank-one update
+    ``v'(m) = v(m) − c(m, θ)² / (v(θ) + σ²)``, ``O(N·M)`` per candidate with
+    ``L⁻¹ k(X, m)`` computed once. A test checks it against BoTorch's and a brute-force refit.
+    """
+
+    def __init__(self, model: Model, mc_points: Tensor) -> None:
+        super().__init__(model=model)
+        self.register_buffer("mc_points", mc_points)
+        with exact():
+            X = model.train_inputs[0]
+            X = X if X.dim() == 3 else X.unsqueeze(0)  # Q x N x d, Q = 1 for one output
+            self._Xtr = X
+            q, n = X.shape[0], X.shape[-2]
+            noise = model.likelihood.noise.reshape(q, -1).expand(q, n)  # learned or per point
+            self._noise = noise.mean(-1).reshape(-1, 1, 1)  # a new solution's: the mean
+            K = self._k(X, X) + torch.diag_embed(noise)
+            self._L = torch.linalg.cholesky(K)
+            mc = mc_points.unsqueeze(0).expand(X.shape[0], -1, -1)
+            self._W = torch.linalg.solve_triangular(self._L, self._k(X, mc), upper=False)
+            prior = self._k(mc, mc, diag=True)  # Q x M
+            self._mean_var = (prior - (self._W**2).sum(-2)).mean(-1).sum()
+
+    def _k(self, a: Tensor, b: Tensor, diag: bool = False) -> Tensor:
+        """The latent kernel (standardized units) between ``Q x n x d`` and ``Q x m x d``."""
+        k = self.model.covar_module(a, b, diag=diag)
+        k = k if diag else k.to_dense()
+        return k if k.dim() == (2 if diag else 3) else k.unsqueeze(0)
+
+    @t_batch_mode_transform(expected_q=1)
+    def forward(self, X: Tensor) -> Tensor:
+        Q = self._Xtr.shape[0]
+        x = X.unsqueeze(-3).expand(*X.shape[:-2], Q, 1, X.shape[-1])  # b x Q x 1 x d
+        mc = self.mc_points.expand(*X.shape[:-2], Q, -1, -1)
+        Xtr = self._Xtr.expand(*X.shape[:-2], -1, -1, -1)
+        v = torch.linalg.solve_triangular(self._L, self._k_b(Xtr, x), upper=False)  # b Q N 1
+        cov = self._k_b(x, mc) - v.transpose(-1, -2) @ self._W  # b x Q x 1 x M
+        var_x = self._k_b(x, x) - v.transpose(-1, -2) @ v  # b x Q x 1 x 1
+        reduction = (cov**2 / (var_x + self._noise)).mean(-1).squeeze(-1)  # b x Q
+        return reduction.sum(-1) - self._mean_var
+
+    def _k_b(self, a: Tensor, b: Tensor) -> Tensor:
+        """``_k`` for batched ``b x Q x n x d`` inputs."""
+        k = self.model.covar_module(a, b).to_dense()
+        return k if k.dim() == a.dim() else k.unsqueeze(-3)
+
+
 class SolutionModel(HyperparameterBacked):
     """Data ``(θ_j, z*_j)`` of the outer loop and the GP fitted to them."""
 
     def __init__(self, contexts: Box, variables: Box, *, kernel: str = "matern32",
-                 dkl_steps: int = 300, dkl_lr: float = 0.01) -> None:
+                 outputs: str = "icm", noise: str = "learned", dkl_steps: int = 300,
+                 dkl_lr: float = 0.01) -> None:
+        if outputs == "independent" and kernel == "dkl":
+            raise ValueError("a deep kernel is shared across outputs: use outputs='icm'")
         self.contexts = contexts
         self.variables = variables
         self.kernel = kernel
+        self.outputs = outputs
+        self.noise = noise
         self.dkl_steps = dkl_steps
         self.dkl_lr = dkl_lr
         self.thetas: list[np.ndarray] = []  # unit cube
         self.zs: list[np.ndarray] = []  # unit cube of the variables
+        self.zvars: list[np.ndarray] = []  # noise variance of each z* (unit cube), if known
         self.params: Params | None = None
         self._model: Model | None = None
 
@@ -121,10 +201,15 @@ class SolutionModel(HyperparameterBacked):
     def q(self) -> int:
         return self.variables.dim
 
-    def add(self, theta: np.ndarray, z_star: np.ndarray) -> None:
-        """Add one solution pair in actual units."""
+    def add(self, theta: np.ndarray, z_star: np.ndarray,
+            z_var: np.ndarray | None = None) -> None:
+        """Add one solution pair in actual units and, with ``noise="argmax_spread"``, the
+        noise variance of ``z*`` per variable in the unit cube of the variables."""
+        if self.noise == "argmax_spread" and z_var is None:
+            raise ValueError("solution noise is 'argmax_spread' but this z* has no variance")
         self.thetas.append(self.contexts.to_unit(theta))
         self.zs.append(self.variables.to_unit(z_star))
+        self.zvars.append(np.zeros(self.q) if z_var is None else np.asarray(z_var, float))
         self._model = None
 
     def _data_kernel(self) -> Kernel:
@@ -134,9 +219,19 @@ class SolutionModel(HyperparameterBacked):
         return base_kernel(self.kernel, None, d)
 
     def _new_model(self, X: Tensor, Y: Tensor) -> Model:
+        Yvar = None
+        if self.noise == "argmax_spread":  # floored: a z* pinned exactly still gets jitter
+            Yvar = torch.tensor(np.maximum(np.array(self.zvars), SOLUTION_NOISE_FLOOR),
+                                dtype=DTYPE)
+        if self.q > 1 and self.outputs == "independent":
+            batch = torch.Size([self.q])
+            kernel = scaled(base_kernel(self.kernel, None, self.contexts.dim, batch_shape=batch),
+                            batch_shape=batch)
+            return SingleTaskGP(X, Y, train_Yvar=Yvar, covar_module=kernel,
+                                outcome_transform=Standardize(m=self.q))
         kernel = self._data_kernel()
         if self.q == 1:
-            return SingleTaskGP(X, Y, covar_module=scaled(kernel),
+            return SingleTaskGP(X, Y, train_Yvar=Yvar, covar_module=scaled(kernel),
                                 outcome_transform=Standardize(m=1))
         noise_prior = LogNormalPrior(loc=-4.0, scale=1.0)
         likelihood = MultitaskGaussianLikelihood(
@@ -182,20 +277,34 @@ class SolutionModel(HyperparameterBacked):
         w = self.variables.width
         return self.variables.low + mean * w, cov * np.outer(std * w, std * w)
 
+    def _acquisition(self, sampling: str, seed: int) -> AcquisitionFunction:
+        if sampling == "ipv":
+            return self.ipv_acquisition(seed)
+        return {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling](self.model)
+
+    def ipv_acquisition(self, seed: int, n_points: int = IPV_MC_POINTS) -> PosteriorIPV:
+        """``ipv`` over the uniform context distribution, integrated on ``n_points`` scrambled
+        Sobol points drawn from ``seed`` (see :class:`PosteriorIPV`)."""
+        if self.q > 1 and self.outputs != "independent":
+            raise ValueError("ipv needs independent outputs (the ICM model is not supported)")
+        mc = torch.tensor(sobol(self.contexts.dim, n_points, seed), dtype=DTYPE)
+        return PosteriorIPV(self.model, mc)
+
     def next_context(self, sampling: str, seed: int, num_restarts: int = 10,
                      raw_samples: int = 512) -> np.ndarray:
-        """``argmax_θ log det Σ_s(θ)`` (eq. 9) or ``tr Σ_s(θ)``, multi-start L-BFGS-B."""
-        acq_cls = {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling]
+        """``argmax_θ log det Σ_s(θ)`` (eq. 9), ``tr Σ_s(θ)`` or the negative integrated
+        variance (``ipv``), by multi-start L-BFGS-B."""
         d = self.contexts.dim
         bounds = torch.stack([torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE)])
         with torch_seed(seed), exact():
-            cand, _ = optimize_acqf(acq_cls(self.model), bounds=bounds, q=1,
+            cand, _ = optimize_acqf(self._acquisition(sampling, seed), bounds=bounds, q=1,
                                     num_restarts=num_restarts, raw_samples=raw_samples)
         return self.contexts.clip(self.contexts.from_unit(cand.detach().numpy()[0]))
 
-    def criterion(self, sampling: str, theta: np.ndarray) -> np.ndarray:
-        """The sampling criterion at contexts ``(n, d_θ)`` in actual units."""
-        acq = {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling](self.model)
+    def criterion(self, sampling: str, theta: np.ndarray, seed: int = 0) -> np.ndarray:
+        """The sampling criterion at contexts ``(n, d_θ)`` in actual units (``seed``: the
+        integration points of ``ipv``)."""
+        acq = self._acquisition(sampling, seed)
         u = torch.tensor(self.contexts.to_unit(np.atleast_2d(theta)), dtype=DTYPE).unsqueeze(-2)
         with torch.no_grad(), exact():
             return acq(u).numpy()

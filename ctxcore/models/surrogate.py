@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from botorch.acquisition import PosteriorMean, UpperConfidenceBound
+from botorch.acquisition import PosteriorMean, UpperConfidenceBound, qLogNoisyExpectedImprovement
 from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
+from botorch.sampling import SobolQMCNormalSampler
 
 from ctxcore.errors import NotFittedError
 from ctxcore.models.common import (
@@ -27,7 +28,7 @@ from ctxcore.models.common import (
     set_params,
 )
 from ctxcore.models.kernels import product_kernel
-from ctxcore.seeding import torch_seed
+from ctxcore.seeding import sobol, torch_seed
 from ctxcore.space import Box
 
 
@@ -41,6 +42,22 @@ def warp_values(warp: str, y: np.ndarray) -> np.ndarray:
     if warp == "bilog":
         return np.sign(y) * np.log1p(np.abs(y))
     return y
+
+
+def warp_variances(warp: str, y: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """Noise variances of the warped targets, to first order: ``g'(y)² var`` (delta method);
+    ``bilog'(y) = 1 / (1 + |y|)``."""
+    if warp == "bilog":
+        return var / (1.0 + np.abs(y)) ** 2
+    return var
+
+
+#: Known noise variances are floored at this fraction of the targets' variance: a batch of
+#: identical runs (sd 0) would otherwise make the GP interpolate exactly and ill-condition it.
+KNOWN_NOISE_FLOOR = 1e-6
+
+#: Quasi-MC samples of the noisy expected improvement (``inner.acquisition: qlognei``).
+NEI_SAMPLES = 128
 
 
 @dataclass(frozen=True)
@@ -64,7 +81,7 @@ class Surrogate(HyperparameterBacked):
 
     def __init__(
         self, variables: Box, contexts: Box, *, kernel: str = "matern32", max_points: int = 600,
-        replacement: str = "fifo", warp: str = "none",
+        replacement: str = "fifo", warp: str = "none", noise: str = "learned",
     ) -> None:
         self.variables = variables
         self.contexts = contexts
@@ -72,8 +89,10 @@ class Surrogate(HyperparameterBacked):
         self.max_points = max_points
         self.replacement = replacement
         self.warp = warp
+        self.noise = noise
         self.X: list[np.ndarray] = []  # unit-cube rows [z, θ]
         self.y: list[float] = []  # sign · J
+        self.yvar: list[float | None] = []  # variance of each J (its mean over runs), if known
         self.outer: list[int] = []  # outer iteration of each point
         self.params: Params | None = None
         self._model: SingleTaskGP | None = None
@@ -87,16 +106,21 @@ class Surrogate(HyperparameterBacked):
     def dz(self) -> int:
         return self.variables.dim
 
-    def add(self, z: np.ndarray, theta: np.ndarray, y: float, outer: int) -> int | None:
-        """Add one observation (actual units); returns the index evicted to respect the cap."""
+    def add(self, z: np.ndarray, theta: np.ndarray, y: float, outer: int,
+            yvar: float | None = None) -> int | None:
+        """Add one observation (actual units) and, when known, the variance of ``y``; returns
+        the index evicted to respect the cap."""
+        if self.noise == "known" and yvar is None:
+            raise ValueError("surrogate noise is 'known' but this observation has no variance")
         row = np.concatenate([self.variables.to_unit(z), self.contexts.to_unit(theta)])
         self.X.append(row)
         self.y.append(float(y))
+        self.yvar.append(None if yvar is None else float(yvar))
         self.outer.append(int(outer))
         self._model = None
         if self.n > self.max_points:
             idx = self._eviction_index(current=int(outer))
-            del self.X[idx], self.y[idx], self.outer[idx]
+            del self.X[idx], self.y[idx], self.yvar[idx], self.outer[idx]
             return idx
         return None
 
@@ -117,10 +141,18 @@ class Surrogate(HyperparameterBacked):
         if self.n == 0:
             raise NotFittedError("the surrogate has no data yet")
         X = torch.tensor(np.array(self.X), dtype=DTYPE)
-        Y = torch.tensor(warp_values(self.warp, np.asarray(self.y)), dtype=DTYPE).unsqueeze(-1)
+        y = np.asarray(self.y)
+        wy = warp_values(self.warp, y)
+        Y = torch.tensor(wy, dtype=DTYPE).unsqueeze(-1)
+        Yvar = None
+        if self.noise == "known":
+            var = warp_variances(self.warp, y, np.asarray(self.yvar, dtype=float))
+            floor = KNOWN_NOISE_FLOOR * max(float(np.var(wy)), 1e-12)
+            Yvar = torch.tensor(np.maximum(var, floor), dtype=DTYPE).unsqueeze(-1)
         with float64():
             model = SingleTaskGP(
-                X, Y, covar_module=product_kernel(self.kernel, self.dz, self.contexts.dim),
+                X, Y, train_Yvar=Yvar,
+                covar_module=product_kernel(self.kernel, self.dz, self.contexts.dim),
                 outcome_transform=Standardize(m=1),
             )
         if self.params is not None:
@@ -144,6 +176,25 @@ class Surrogate(HyperparameterBacked):
                    opts: AcqOptions = AcqOptions()) -> np.ndarray:
         """``argmax_z μ_o(z, θ) + β^½ σ_o(z, θ)`` with θ fixed (paper eq. 6, Alg. 1 line 4)."""
         return self._argmax_at(UpperConfidenceBound(self.model, beta=beta), theta, seed, opts)
+
+    def nei_argmax(self, theta: np.ndarray, seed: int,
+                   opts: AcqOptions = AcqOptions()) -> np.ndarray:
+        """``argmax_z`` of BoTorch's log noisy expected improvement at θ (fixed).
+
+        The incumbent is uncertain, so NEI integrates over the joint posterior of the baseline:
+        every z evaluated so far (in any context), placed at θ, pruned to those that may be the
+        best there. With a surrogate shared across contexts, a new context starts from what the
+        others taught about it instead of from no incumbent at all.
+        """
+        t_unit = self.contexts.to_unit(theta)
+        zs = np.unique(np.array(self.X)[:, : self.dz], axis=0)
+        baseline = np.hstack([zs, np.broadcast_to(t_unit, (len(zs), self.contexts.dim))])
+        with torch_seed(seed), exact():
+            acq = qLogNoisyExpectedImprovement(
+                self.model, X_baseline=torch.tensor(baseline, dtype=DTYPE),
+                sampler=SobolQMCNormalSampler(sample_shape=torch.Size([NEI_SAMPLES]), seed=seed),
+                prune_baseline=True)
+        return self._argmax_at(acq, theta, seed, opts)
 
     def mean_argmax(self, theta: np.ndarray, seed: int,
                     opts: AcqOptions = AcqOptions()) -> np.ndarray:
@@ -187,6 +238,42 @@ class Surrogate(HyperparameterBacked):
         best = max(idxs, key=lambda i: self.y[i])
         return self.variables.from_unit(self.X[best][: self.dz])
 
+    def best_evaluated_mean(self, outer: int) -> np.ndarray:
+        """The evaluated z of outer iteration ``outer`` with the best posterior mean there.
+
+        Under noise the best *observed* value is biased upward (the winner's curse) and the
+        posterior-mean argmax is a point never evaluated; the best posterior mean among
+        evaluated points (Ax's default recommendation) is neither.
+        """
+        idxs = [i for i, o in enumerate(self.outer) if o == outer]
+        if not idxs:
+            raise NotFittedError(f"no observation left for outer iteration {outer}")
+        X = torch.tensor(np.array([self.X[i] for i in idxs]), dtype=DTYPE)
+        with torch.no_grad(), exact():
+            mean = self.model.posterior(X).mean.numpy()[:, 0]
+        best = idxs[int(np.argmax(mean))]
+        return self.variables.from_unit(self.X[best][: self.dz])
+
+    def argmax_spread(self, theta: np.ndarray, outer: int, seed: int, samples: int = 64,
+                      candidates: int = 256) -> np.ndarray:
+        """How well the data pin down ``z*(θ)``: the variance, per variable in the unit cube,
+        of ``argmax_z`` of ``samples`` joint posterior draws of ``GP_o(·, θ)`` over the
+        evaluated z of outer iteration ``outer`` and ``candidates`` Sobol points.
+
+        Near 0 where every draw peaks at the same z; of the order of 1/12 (a uniform argmax)
+        where the objective is flat in z at θ and ``z*`` is not identifiable.
+        """
+        t_unit = self.contexts.to_unit(theta)
+        own = [self.X[i][: self.dz] for i, o in enumerate(self.outer) if o == outer]
+        cand = np.vstack([np.array(own).reshape(-1, self.dz),
+                          sobol(self.dz, candidates, seed)])
+        X = np.hstack([cand, np.broadcast_to(t_unit, (len(cand), self.contexts.dim))])
+        with torch.no_grad(), exact(), torch_seed(seed):
+            draws = self.model.posterior(torch.tensor(X, dtype=DTYPE)).rsample(
+                torch.Size([samples]))[..., 0]  # samples x candidates
+        best = cand[draws.argmax(dim=-1).numpy()]  # samples x d_z
+        return best.var(axis=0)
+
     def predict(self, z: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance of the (warped) ``sign·J``.
 
@@ -204,10 +291,11 @@ class Surrogate(HyperparameterBacked):
         """Data and hyperparameters: enough to rebuild the model (adaptive #2 at query time)."""
         return {
             "kernel": self.kernel, "max_points": self.max_points,
-            "replacement": self.replacement, "warp": self.warp,
+            "replacement": self.replacement, "warp": self.warp, "noise": self.noise,
             "variables": self.variables.to_list(),
             "contexts": self.contexts.to_list(), "X": [r.tolist() for r in self.X],
-            "y": list(self.y), "outer": list(self.outer), "params": self.params,
+            "y": list(self.y), "yvar": list(self.yvar), "outer": list(self.outer),
+            "params": self.params,
         }
 
     @classmethod
@@ -216,9 +304,10 @@ class Surrogate(HyperparameterBacked):
 
         s = cls(Box([Dim(**v) for v in d["variables"]]), Box([Dim(**c) for c in d["contexts"]]),
                 kernel=d["kernel"], max_points=d["max_points"], replacement=d["replacement"],
-                warp=d.get("warp", "none"))
+                warp=d.get("warp", "none"), noise=d.get("noise", "learned"))
         s.X = [np.asarray(r, float) for r in d["X"]]
         s.y = [float(v) for v in d["y"]]
+        s.yvar = [None if v is None else float(v) for v in d.get("yvar", [None] * len(s.y))]
         s.outer = [int(o) for o in d["outer"]]
         s.params = d["params"]
         return s

@@ -31,9 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from ctxcore.driver import Observation, Request, StudyDriver
+from ctxcore.driver import Request, StudyDriver
 from ctxcore.errors import CtxError, ObjectiveError
-from ctxcore.executors import Executor, aggregate, split_batches
+from ctxcore.executors import (
+    Executor,
+    aggregate,
+    split_batches,
+    summarize_runs,
+    value_variance,
+)
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
 from ctxcore.spec import StudySpec
@@ -77,17 +83,6 @@ def owner_is_dead(owner: str | None) -> bool:
     except PermissionError:
         return False
     return False
-
-
-def summarize_runs(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """``{metric: {"mean", "min", "max"}}`` over the runs of an evaluation."""
-    keys = sorted({k for r in runs for k in r})
-    out = {}
-    for key in keys:
-        vals = np.array([r[key] for r in runs if key in r], float)
-        out[key] = {"mean": float(vals.mean()), "min": float(vals.min()),
-                    "max": float(vals.max())}
-    return out
 
 
 class StudyRunner(threading.Thread):
@@ -164,13 +159,11 @@ class StudyRunner(threading.Thread):
                 return
 
     def _restore(self, spec: StudySpec) -> StudyDriver:
-        told = self.store.told_evaluations(self.study_id)
-        if not told:
+        obs, checkpoint = self.store.told_observations(self.study_id)
+        if not obs:
             return StudyDriver(spec, study_id=self.study_id)
-        obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z),
-                                   tuple(e.seeds), e.kind), e.value) for e in told]
         with _MODEL_LOCK:
-            return StudyDriver.restore(spec, obs, told[-1].checkpoint, study_id=self.study_id)
+            return StudyDriver.restore(spec, obs, checkpoint, study_id=self.study_id)
 
     @staticmethod
     def _best(spec: StudySpec, driver: StudyDriver) -> float | None:
@@ -196,8 +189,9 @@ class StudyRunner(threading.Thread):
             return False, best
         runs = [r for i in range(len(batches)) if i in results for r in results[i]]
         value = None if error is not None else aggregate(runs)
+        metrics = summarize_runs(runs) if runs and error is None else None
         with _MODEL_LOCK:
-            told = driver.tell(req, value)
+            told = driver.tell(req, value, value_variance(metrics, len(runs)))
         if value is not None and (best is None or spec.sign * value > spec.sign * best):
             best = value
         solution = policy = None
@@ -207,7 +201,7 @@ class StudyRunner(threading.Thread):
             policy = (told.policy_version, driver.policy.artifact)
         outcome = EvaluationOutcome(
             value=value, status="failed" if error is not None else "done", error=error,
-            metrics=summarize_runs(runs) if runs and error is None else None,
+            metrics=metrics,
             workers=sorted(workers), checkpoint=told.checkpoint,
             next_position=driver.position, best_value=best, solution=solution, policy=policy)
         if not self.store.finish_evaluation(self.study_id, eval_id, outcome,

@@ -20,6 +20,8 @@ from typing import Any
 
 from sqlalchemy import func, or_, select, update
 
+from ctxcore.driver import Observation, Request
+from ctxcore.executors import value_variance
 from services.api.db import Database
 from services.api.models import (
     ACTIVE_STATUSES,
@@ -153,6 +155,18 @@ class Store:
                 select(EvaluationRow).where(EvaluationRow.study_id == study_id,
                                             EvaluationRow.status.in_(("done", "failed")))
                 .order_by(EvaluationRow.seq)).all())
+
+    def told_observations(
+        self, study_id: str
+    ) -> tuple[list[Observation], dict[str, Any] | None]:
+        """The told evaluations as the driver's observations (value and its variance, from
+        the stored run summary) and the checkpoint stored with the last one: what
+        ``StudyDriver.restore`` takes."""
+        told = self.told_evaluations(study_id)
+        obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
+                                   e.kind), e.value, value_variance(e.metrics, len(e.seeds)))
+               for e in told]
+        return obs, (told[-1].checkpoint if told else None)
 
     def open_evaluation(self, study_id: str, seq: int, outer: int, inner: int, kind: str,
                         z: list[float], theta: list[float], seeds: list[int],

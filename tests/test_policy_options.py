@@ -1,0 +1,383 @@
+"""The policy-quality options, each against an independent reference: known-noise GP posterior
+against the closed form, ``best_evaluated_mean`` on a toy whose answer is known, independent
+outputs on data built with different lengthscales, ``ipv`` against a brute-force integral,
+CGP-UCB's β against its formula, and the spec errors of bad combinations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from service_fixtures import db_url, pg_url  # noqa: F401
+
+from ctxcore import Box, Policy, StudySpec
+from ctxcore.driver import Observation, StudyDriver
+from ctxcore.errors import SpecError, StudyStateError
+from ctxcore.executors import aggregate, summarize_runs, value_variance
+from ctxcore.models.solution import SolutionModel
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.objectives import get
+from ctxcore.seeding import sobol
+from ctxcore.study import run_study
+
+
+def matern32(x1: np.ndarray, x2: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    d = np.sqrt((((x1[:, None, :] - x2[None, :, :]) / ls) ** 2).sum(-1))
+    return (1 + np.sqrt(3) * d) * np.exp(-np.sqrt(3) * d)
+
+
+VARS = Box.from_bounds([(-1, 2)], names=["z"])
+CTX = Box.from_bounds([(0, 2)], names=["t"])
+
+
+def spec(**over) -> StudySpec:
+    d = {"name": "t", "objective": {"name": "synthetic.quadratic1d", "simulations": 3,
+                                    "batch_size": 3},
+         "contexts": [{"name": "t", "low": 0, "high": 2}],
+         "variables": [{"name": "z", "low": -1, "high": 2}],
+         "outer": {"iterations": 3, "initial": 2}, "inner": {"iterations": 3, "initial": 3}}
+    for k, v in over.items():
+        d[k] = {**d[k], **v} if isinstance(v, dict) and k in d else v
+    return StudySpec.model_validate(d)
+
+
+# -- known noise ----------------------------------------------------------------------------
+def test_known_noise_posterior_equals_closed_form():
+    """μ = c + K*(K + diag(σ²_i))⁻¹(Y − c), var = s² − K*(K + diag σ²)⁻¹K*ᵀ with the told
+    variances (standardized) on the diagonal, not a learned noise."""
+    s = Surrogate(VARS, CTX, noise="known")
+    rng = np.random.default_rng(0)
+    yvar = rng.uniform(0.001, 0.3, 20)
+    for v in yvar:
+        z, t = VARS.from_unit(rng.random(1)), CTX.from_unit(rng.random(1))
+        s.add(z, t, -float((z[0] - np.sin(t[0])) ** 2) + math.sqrt(v) * rng.normal(), 0, yvar=v)
+    s.fit(seed=1)
+    m = s.model
+    ls_z = m.covar_module.base_kernel.kernels[0].lengthscale.detach().numpy().ravel()
+    ls_t = m.covar_module.base_kernel.kernels[1].lengthscale.detach().numpy().ravel()
+    scale = float(m.covar_module.outputscale.detach())
+    const = float(m.mean_module.constant.detach())
+    X, y = np.array(s.X), np.asarray(s.y)
+    y_std = y.std(ddof=1)
+    Y = (y - y.mean()) / y_std
+
+    def k(a, b):
+        return scale * matern32(a[:, :1], b[:, :1], ls_z) * matern32(a[:, 1:], b[:, 1:], ls_t)
+
+    A = k(X, X) + np.diag(yvar / y_std**2)  # the told variances, standardized
+    Xs = np.random.default_rng(5).random((7, 2))
+    Ks = k(Xs, X)
+    mu = const + Ks @ np.linalg.solve(A, Y - const)
+    var = scale - np.einsum("ij,ji->i", Ks, np.linalg.solve(A, Ks.T))
+    mean, variance = s.predict(VARS.from_unit(Xs[:, :1]), CTX.from_unit(Xs[:, 1:]))
+    np.testing.assert_allclose(mean, y.mean() + y_std * mu, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(variance, y_std**2 * var, rtol=1e-6, atol=1e-12)
+
+
+def test_value_variance_is_sd_squared_over_n():
+    runs = [{"value": 1.0}, {"value": 4.0}, {"value": 2.5}]
+    assert value_variance(summarize_runs(runs), 3) == pytest.approx(np.var([1, 4, 2.5],
+                                                                          ddof=1) / 3)
+    assert value_variance(summarize_runs(runs[:1]), 1) is None
+    assert value_variance(None, 3) is None
+
+
+def test_known_noise_study_restores_and_refuses_a_missing_variance():
+    sp = spec(surrogate={"noise": "known"})
+    f = get("synthetic.quadratic1d").objective()
+    driver, told = StudyDriver(sp), []
+    while (req := driver.ask()) is not None:
+        runs = [f(np.array(req.z), np.array(req.theta), s) for s in req.seeds]
+        var = value_variance(summarize_runs(runs), len(runs))
+        assert var is not None and var > 0
+        with pytest.raises(StudyStateError, match="variance"):
+            driver.tell(req, aggregate(runs))  # known noise needs it
+        driver.tell(req, aggregate(runs), var)
+        told.append(driver.history[-1])
+        if len(told) == 5:
+            cut = driver.checkpoint()
+            mid = StudyDriver.restore(sp, list(told), cut)
+            assert mid.ask() == driver.ask()  # the same next point as the uninterrupted study
+    replayed = StudyDriver.restore(sp, told)
+    assert replayed.policy.to_json() == driver.policy.to_json()
+    # run_study computes the variances from its runs the same way
+    assert run_study(sp).policy.to_json() == driver.policy.to_json()
+
+
+# -- recommendation rules -------------------------------------------------------------------
+def test_best_evaluated_mean_avoids_the_lucky_outlier():
+    """Evaluations of f(z) = −(z − 0.5)² whose runs agree (variance 1e-4), and one at z = 2
+    whose runs disagreed (variance 1) and whose mean came out lucky, above the true maximum:
+    the best observed is that outlier; the best posterior mean among evaluated points is the
+    one nearest the optimum, and it is the argmax of the closed-form posterior mean there."""
+    s = Surrogate(VARS, CTX, noise="known")
+    zs = np.linspace(-1, 2, 10)
+    rng = np.random.default_rng(3)
+    for z in zs:
+        lucky = bool(np.isclose(z, 2.0))
+        y = 0.5 if lucky else -(z - 0.5) ** 2 + 0.01 * rng.normal()
+        s.add(np.array([z]), np.array([1.0]), y, 0, yvar=1.0 if lucky else 1e-4)
+    s.fit(seed=0)
+    assert s.best_observed(0)[0] == pytest.approx(2.0)
+    best = s.best_evaluated_mean(0)[0]
+    assert best in zs
+    assert abs(best - 0.5) == pytest.approx(np.abs(zs - 0.5).min())
+    # the closed-form posterior mean at the evaluated points (told variances on the diagonal)
+    m = s.model
+    ls_z = m.covar_module.base_kernel.kernels[0].lengthscale.detach().numpy().ravel()
+    ls_t = m.covar_module.base_kernel.kernels[1].lengthscale.detach().numpy().ravel()
+    scale = float(m.covar_module.outputscale.detach())
+    const = float(m.mean_module.constant.detach())
+    X, y = np.array(s.X), np.asarray(s.y)
+    Y = (y - y.mean()) / y.std(ddof=1)
+    K = scale * matern32(X[:, :1], X[:, :1], ls_z) * matern32(X[:, 1:], X[:, 1:], ls_t)
+    yvar = np.where(np.isclose(zs, 2.0), 1.0, 1e-4) / y.std(ddof=1) ** 2
+    mu = const + K @ np.linalg.solve(K + np.diag(yvar), Y - const)
+    assert best == zs[int(np.argmax(mu))]
+
+
+def test_driver_returns_best_evaluated_mean_and_runs_qlognei_and_cgp_ucb():
+    for over in ({"inner": {"returns": "best_evaluated_mean"}},
+                 {"inner": {"acquisition": "qlognei", "returns": "best_evaluated_mean"}},
+                 {"inner": {"beta_schedule": "cgp_ucb"}},
+                 {"outer": {"sampling": "ipv"}}):
+        sp = spec(objective={"simulations": 1, "batch_size": 1}, **over)
+        res = run_study(sp)
+        kinds = {e.request.kind for e in res.evaluations}
+        assert kinds == {"sobol", sp.inner.acquisition}
+        for sol in res.solutions:
+            if sp.inner.returns == "best_evaluated_mean":  # z* is one of its context's points
+                evaluated = [e.request.z for e in res.evaluations if e.outer == sol.outer]
+                assert sol.z in evaluated
+
+
+def test_cgp_ucb_beta_matches_krause_ong():
+    sp = spec(inner={"beta_schedule": "cgp_ucb", "beta_delta": 0.05})
+    d = StudyDriver(sp)
+    for n in (0, 7):
+        d.surrogate.X = [np.zeros(2)] * n
+        d.surrogate.y = [0.0] * n
+        t, dim = n + 1, 2
+        assert d._beta(3) == pytest.approx(2 * math.log(t ** (dim / 2 + 2) * math.pi ** 2
+                                                        / (3 * 0.05)))
+    assert StudyDriver(spec(inner={"beta": 4.0, "beta_decay": 0.5}))._beta(3) == 0.5
+
+
+# -- solution model -------------------------------------------------------------------------
+C2 = Box.from_bounds([(0, 1), (0, 1)], names=["a", "b"])
+V2 = Box.from_bounds([(0, 1), (0, 1)], names=["x", "y"])
+
+
+def two_scale_data(n: int = 20, seed: int = 0):
+    """Output 0 varies fast along θ_a, output 1 slowly along θ_b."""
+    T = np.random.default_rng(seed).random((n, 2))
+    return T, np.stack([0.5 + 0.4 * np.sin(8 * T[:, 0]), 0.5 + 0.1 * T[:, 1]], 1)
+
+
+def test_independent_outputs_learn_their_own_lengthscales():
+    T, Z = two_scale_data()
+    sm = SolutionModel(C2, V2, outputs="independent")
+    for t, z in zip(T, Z, strict=True):
+        sm.add(t, z)
+    sm.fit(0)
+    ls = sm.model.covar_module.base_kernel.lengthscale.detach().numpy().reshape(2, 2)
+    assert ls[0, 0] < 0.5  # the fast output's θ_a lengthscale is short ...
+    assert ls[1, 0] > 5 * ls[0, 0]  # ... the slow output's is not forced to it
+    # the numpy policy equals the torch posterior, mean and (diagonal) covariance
+    policy = Policy(sm.export())
+    Tt = np.random.default_rng(1).random((50, 2))
+    pred = policy.predict(Tt, clip=False)
+    mu, cov = sm.posterior(Tt)
+    np.testing.assert_allclose(pred.mean, mu, atol=1e-9)
+    np.testing.assert_allclose(pred.cov, cov, atol=1e-12)
+    assert np.all(pred.cov[:, 0, 1] == 0)
+    # and it predicts the fast output better than the ICM model on the same data
+    icm = SolutionModel(C2, V2, outputs="icm")
+    for t, z in zip(T, Z, strict=True):
+        icm.add(t, z)
+    icm.fit(0)
+    truth = np.stack([0.5 + 0.4 * np.sin(8 * Tt[:, 0]), 0.5 + 0.1 * Tt[:, 1]], 1)
+    err_ind = np.abs(pred.mean - truth).mean()
+    err_icm = np.abs(Policy(icm.export()).predict(Tt, clip=False).mean - truth).mean()
+    assert err_ind < err_icm
+
+
+def test_ipv_equals_brute_force_integral():
+    """ipv(θ) = −mean over the Sobol points m of Var[f(m) | data ∪ {θ}] (noise at θ), from the
+    fitted hyperparameters by a refit in numpy, for one output and, summed in standardized
+    units, two; for one output also BoTorch's fantasy-based integrated variance."""
+    T, Z = two_scale_data(12, seed=4)
+    cands = np.random.default_rng(9).random((5, 2))
+    for q in (1, 2):
+        variables = V2 if q == 2 else Box.from_bounds([(0, 1)], names=["x"])
+        sm = SolutionModel(C2, variables, outputs="independent")
+        for t, z in zip(T, Z, strict=True):
+            sm.add(t, z[:q])
+        sm.fit(0)
+        got = sm.criterion("ipv", cands, seed=7)
+        mc = sobol(2, 512, 7)
+        m = sm.model
+        ls = m.covar_module.base_kernel.lengthscale.detach().numpy().reshape(q, 2)
+        s2 = m.covar_module.outputscale.detach().numpy().reshape(q)
+        noise = m.likelihood.noise.detach().numpy().reshape(q)
+        X = np.array(sm.thetas)
+        total = np.zeros(len(cands))
+        for j in range(q):
+            def k(a, b, scale=s2[j], lengths=ls[j]):
+                return scale * matern32(a, b, lengths)
+            for i, c in enumerate(cands):
+                Xp = np.vstack([X, c])
+                A = k(Xp, Xp) + noise[j] * np.eye(len(Xp))
+                Km = k(mc, Xp)
+                var = s2[j] - np.einsum("ij,ji->i", Km, np.linalg.solve(A, Km.T))
+                total[i] += var.mean()  # standardized units, summed over outputs
+        np.testing.assert_allclose(got, -total, rtol=1e-6)
+        if q == 1:  # and BoTorch's fantasy-based qNegIntegratedPosteriorVariance agrees
+            from botorch.acquisition import qNegIntegratedPosteriorVariance
+
+            from ctxcore.models.common import DTYPE, exact
+
+            with exact():
+                ref = qNegIntegratedPosteriorVariance(
+                    m, mc_points=torch.tensor(mc, dtype=DTYPE))(
+                    torch.tensor(cands, dtype=DTYPE).unsqueeze(-2)).detach().numpy()
+            sd = float(m.outcome_transform.stdvs.reshape(-1)[0])  # BoTorch: the outputs' units
+            np.testing.assert_allclose(got, ref / sd**2, rtol=1e-6)
+        assert C2.contains(sm.next_context("ipv", seed=7))
+
+
+def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
+    """With one data kernel, log det and trace rank contexts alike (issue #11, cause 4); with
+    independent outputs they do not."""
+    T, Z = two_scale_data(10, seed=2)
+    sm = SolutionModel(C2, V2, outputs="independent")
+    for t, z in zip(T, Z, strict=True):
+        sm.add(t, z)
+    sm.fit(0)
+    grid = np.random.default_rng(0).random((400, 2))
+    from scipy.stats import spearmanr
+
+    rho = spearmanr(sm.criterion("logdet", grid), sm.criterion("trace", grid)).statistic
+    assert rho < 0.99
+
+
+# -- spec validation ------------------------------------------------------------------------
+@pytest.mark.parametrize("over, field", [
+    ({"outer": {"sampling": "ipv"}, "variables": [{"name": "x", "low": 0, "high": 1},
+                                                  {"name": "y", "low": 0, "high": 1}]},
+     "outer.sampling"),
+    ({"solution_model": {"kernel": "dkl", "outputs": "independent"}},
+     "solution_model.outputs"),
+    ({"surrogate": {"noise": "known"}, "objective": {"simulations": 1, "batch_size": 1}},
+     "surrogate.noise"),
+    ({"inner": {"beta_delta": 1.5}}, "inner.beta_delta"),
+    ({"inner": {"returns": "best"}}, "inner.returns"),
+    ({"solution_model": {"outputs": "lmc2"}}, "solution_model.outputs"),
+    ({"solution_model": {"noise": "argmax_spread", "kernel": "dkl"}},
+     "solution_model.noise"),
+])
+def test_bad_option_combinations_name_the_field(over, field):
+    d = {"name": "t", "objective": {"name": "synthetic.quadratic1d", "simulations": 3},
+         "contexts": [{"name": "t", "low": 0, "high": 2}],
+         "variables": [{"name": "z", "low": -1, "high": 2}]}
+    for k, v in over.items():
+        d[k] = {**d[k], **v} if isinstance(v, dict) and k in d else v
+    with pytest.raises(SpecError, match=field.replace(".", r"\.")):
+        StudySpec.parse(d)
+
+
+
+# -- the service path, on both stores ---------------------------------------------------------
+@pytest.mark.timeout(300)
+def test_known_noise_through_the_service_equals_in_process(db_url):  # noqa: F811
+    """The orchestrator tells each evaluation's variance from its runs and stores the run
+    summary it came from; restoring from SQL tells exactly the same variances, and the served
+    policy equals an in-process run of the same spec."""
+    from fastapi.testclient import TestClient
+    from service_fixtures import TINY_SPEC, wait_status
+
+    from services.api.db import Database
+    from services.api.main import create_app
+    from services.api.settings import Settings
+    from services.api.store import Store
+
+    body = {**TINY_SPEC, "surrogate": {"noise": "known"},
+            "inner": {**TINY_SPEC["inner"], "returns": "best_evaluated_mean"}}
+    with TestClient(create_app(Settings(database_url=db_url, workers=0))) as c:
+        sid = c.post("/studies", json=body).json()["id"]
+        assert wait_status(c, sid, timeout=240)["status"] == "completed"
+        served = c.get(f"/studies/{sid}/policy").json()
+    db = Database(db_url)
+    try:
+        obs, checkpoint = Store(db).told_observations(sid)
+    finally:
+        db.dispose()
+    sp = StudySpec.model_validate(body)
+    expected = run_study(sp)
+    assert [o.variance for o in obs] == [e.variance for e in expected.evaluations]
+    assert all(v is not None and v > 0 for v in (o.variance for o in obs))
+    restored = StudyDriver.restore(sp, obs, checkpoint)
+    for art in (served, restored.policy.artifact):
+        assert art["weights"] == expected.policy.artifact["weights"]
+        assert art["solutions"] == expected.policy.artifact["solutions"]
+
+
+# -- the spread of z* as the solution model's noise ------------------------------------------
+def test_argmax_spread_is_small_where_z_star_is_pinned_and_large_where_flat():
+    """Data of f(z, θ) = −(z − 0.5)² at θ = 0.2 and of a flat f at θ = 1.8: posterior draws
+    peak at one z in the first context and anywhere in the second."""
+    s = Surrogate(VARS, CTX)
+    rng = np.random.default_rng(1)
+    for z in np.linspace(-1, 2, 12):
+        s.add(np.array([z]), np.array([0.2]), -(z - 0.5) ** 2 + 0.01 * rng.normal(), 0)
+        s.add(np.array([z]), np.array([1.8]), 0.01 * rng.normal(), 1)
+    s.fit(seed=0)
+    pinned = s.argmax_spread(np.array([0.2]), 0, seed=3)
+    flat = s.argmax_spread(np.array([1.8]), 1, seed=3)
+    assert pinned.shape == (1,) and pinned[0] < 1e-3
+    assert flat[0] > 0.02  # a uniform argmax on the unit interval has variance 1/12
+    np.testing.assert_array_equal(s.argmax_spread(np.array([1.8]), 1, seed=3), flat)
+
+
+def test_solution_noise_discounts_an_unidentifiable_solution():
+    """GP_s with per-solution noise: a z* given a large variance barely moves the policy, and
+    the numpy policy equals the torch posterior."""
+    T = np.linspace(0.05, 0.95, 9)[:, None] * np.ones((1, 2))
+    Z = np.stack([0.2 + 0.6 * T[:, 0], 0.5 * np.ones(9)], 1)
+    zvar = np.full((9, 2), 1e-5)
+    Z[4] = [0.95, 0.05]  # an arbitrary z* where the objective was flat ...
+    zvar[4] = [1 / 12, 1 / 12]  # ... and its spread says so
+    fits = {}
+    for noise in ("learned", "argmax_spread"):
+        sm = SolutionModel(C2, V2, outputs="independent", noise=noise)
+        for t, z, v in zip(T, Z, zvar, strict=True):
+            sm.add(t, z, v if noise == "argmax_spread" else None)
+        sm.fit(0)
+        policy = Policy(sm.export())
+        pred = policy.predict(T[4], clip=False)
+        mu, cov = sm.posterior(T[4:5])
+        np.testing.assert_allclose(pred.mean, mu[0], atol=1e-9)
+        np.testing.assert_allclose(pred.cov, cov[0], atol=1e-12)
+        fits[noise] = pred.mean
+    truth = np.array([0.2 + 0.6 * T[4, 0], 0.5])
+    assert np.abs(fits["argmax_spread"] - truth).max() < 0.05
+    assert np.abs(fits["learned"] - truth).max() > np.abs(fits["argmax_spread"] - truth).max()
+
+
+def test_argmax_spread_study_restores_exactly():
+    sp = StudySpec.model_validate({
+        "name": "t", "objective": {"name": "synthetic.nonsmooth_reference", "simulations": 1,
+                                   "batch_size": 1},
+        "contexts": [{"name": "t1", "low": -5, "high": 5}, {"name": "t2", "low": -10,
+                                                              "high": 10}],
+        "variables": [{"name": "z1", "low": -5, "high": 10}, {"name": "z2", "low": 0,
+                                                               "high": 15}],
+        "outer": {"iterations": 4, "initial": 2}, "inner": {"iterations": 2, "initial": 3},
+        "solution_model": {"outputs": "independent", "noise": "argmax_spread"}})
+    res = run_study(sp)
+    assert all(s.z_var is not None and len(s.z_var) == 2 for s in res.solutions)
+    obs = [Observation(e.request, e.value) for e in res.evaluations]
+    assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
+    assert StudyDriver.restore(sp, obs).policy.to_json() == res.policy.to_json()
