@@ -159,7 +159,7 @@ class EmbeddedRun:
     def _write_surrogate(self) -> None:
         """``surrogate.json``: the final ``Surrogate.to_dict()`` (adaptive #2 of ``ctx evaluate``),
         rebuilt from the stored evaluations and the last checkpoint without refitting."""
-        from services.evaluate import study_surrogate
+        from services.api.service import study_surrogate
 
         try:
             surrogate = study_surrogate(self.engine.store, self.study_id, self.spec)
@@ -171,22 +171,10 @@ class EmbeddedRun:
 
     def _write_outputs(self) -> None:
         store, service = self.engine.store, self.engine.service
-        st = service.get(self.study_id)
         row = store.policy(self.study_id)
         if row is not None:
             (self.out / "policy.json").write_text(json.dumps(row.artifact))
             policy_png(Policy(row.artifact), self.out / "policy.png")
         self._write_surrogate()
-        done = [e for e in service.all_evaluations(self.study_id) if e.value is not None]
-        best = max(done, key=lambda e: self.spec.sign * e.value) if done else None  # type: ignore[operator]
-        summary = {
-            "study_id": self.study_id, "name": self.spec.name, "status": st.status,
-            "error": st.error, "progress": st.progress.model_dump(),
-            "policy_version": st.policy_version,
-            "best": best.model_dump(mode="json") if best else None,
-            "solutions": service.solutions(self.study_id).model_dump(mode="json")["data"],
-            "seconds": (st.finished_at - st.started_at).total_seconds()
-            if st.finished_at and st.started_at else None,
-            "spec": self.spec.model_dump(mode="json"),
-        }
+        summary = service.summary(self.study_id).model_dump(mode="json")
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -62,24 +62,11 @@ class Inputs:
     surrogate_source: str | None
 
 
-def study_surrogate(store: Any, study_id: str, spec: Any) -> dict[str, Any] | None:
-    """The final surrogate of a study (``Surrogate.to_dict()``), rebuilt without refitting from
-    the told evaluations and the checkpoint stored with the last one (``StudyDriver.restore``)."""
-    from ctxcore.driver import Observation, Request, StudyDriver
-
-    told = store.told_evaluations(study_id)
-    if not told or told[-1].checkpoint is None:
-        return None
-    obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
-                               e.kind), e.value) for e in told]
-    driver = StudyDriver.restore(spec, obs, told[-1].checkpoint, study_id=study_id)
-    return driver.surrogate.to_dict()
-
-
 def load_study(study_id: str, database_url: str | None = None) -> Inputs:
     """Latest policy, final surrogate and objective params of a study in the service store."""
     from ctxcore.spec import StudySpec
     from services.api.db import Database
+    from services.api.service import study_surrogate
     from services.api.settings import Settings
     from services.api.store import Store
 

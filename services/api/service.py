@@ -159,6 +159,28 @@ class StudyService:
             raise NotFound(f"study {study_id} has no policy version {version}")
         return row.artifact
 
+    def surrogate(self, study_id: str) -> dict:
+        """The final surrogate ``GP_o`` (``Surrogate.to_dict()``, adaptive #2's input), rebuilt
+        from the stored evaluations and the last checkpoint; 409 before the first one."""
+        row = self._row(study_id)
+        surrogate = study_surrogate(self.store, study_id, StudySpec.model_validate(row.spec))
+        if surrogate is None:
+            raise Conflict(f"study {study_id} has no surrogate yet")
+        return surrogate
+
+    def summary(self, study_id: str) -> schemas.StudySummary:
+        """Status, progress, the best evaluation by the spec's sense, solutions and duration."""
+        st = self.get(study_id)
+        sign = StudySpec.model_validate(st.spec).sign
+        done = [e for e in self.all_evaluations(study_id) if e.value is not None]
+        best = max(done, key=lambda e: sign * e.value) if done else None  # type: ignore[operator]
+        seconds = ((st.finished_at - st.started_at).total_seconds()
+                   if st.finished_at and st.started_at else None)
+        return schemas.StudySummary(
+            study_id=st.id, name=st.name, status=st.status, error=st.error,
+            progress=st.progress, policy_version=st.policy_version, best=best,
+            solutions=self.solutions(study_id).data, seconds=seconds, spec=st.spec)
+
     def plot(self, study_id: str) -> bytes:
         """PNG of the latest policy (see :func:`ctxcore.plots.policy_png`)."""
         return policy_png(self.cache.get(study_id))
@@ -195,6 +217,21 @@ class StudyService:
             raise Invalid(f"context: {context!r} is not a comma-separated list of numbers") \
                 from None
         return self.predict(study_id, [values], version).results[0]
+
+
+def study_surrogate(store: Store, study_id: str, spec: StudySpec) -> dict | None:
+    """The final surrogate of a study (``Surrogate.to_dict()``), rebuilt without refitting from
+    the told evaluations and the checkpoint stored with the last one (``StudyDriver.restore``);
+    ``None`` before the first checkpoint."""
+    from ctxcore.driver import Observation, Request, StudyDriver
+
+    told = store.told_evaluations(study_id)
+    if not told or told[-1].checkpoint is None:
+        return None
+    obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
+                               e.kind), e.value) for e in told]
+    driver = StudyDriver.restore(spec, obs, told[-1].checkpoint, study_id=study_id)
+    return driver.surrogate.to_dict()
 
 
 def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]

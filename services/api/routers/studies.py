@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, status
+from fastapi.responses import JSONResponse
 
 from ctxcore.spec import StudySpec
 from services.api import schemas
@@ -69,3 +70,19 @@ def list_evaluations(study_id: str, service: ServiceDep, limit: Limit = 100,
 def list_solutions(study_id: str, service: ServiceDep) -> schemas.SolutionsPublic:
     """The ``(θ_j, z*_j)`` pairs of the outer loop."""
     return service.solutions(study_id)
+
+
+@router.get("/{study_id}/summary", response_model=schemas.StudySummary)
+def get_summary(study_id: str, service: ServiceDep) -> schemas.StudySummary:
+    """Outcome of a study: status, progress, best evaluation, solutions, duration, spec (what
+    ``ctx run`` writes to ``summary.json``)."""
+    return service.summary(study_id)
+
+
+@router.get("/{study_id}/surrogate", response_model=dict[str, Any],
+            responses={409: {"model": schemas.ErrorPublic,
+                             "description": "no evaluation told yet"}})
+def get_surrogate(study_id: str, service: ServiceDep) -> JSONResponse:
+    """The final surrogate ``GP_o(z, θ)`` (``Surrogate.to_dict()``; ``ctx evaluate
+    --surrogate`` runs adaptive #2 on it), rebuilt from the stored evaluations."""
+    return JSONResponse(service.surrogate(study_id))
