@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from ctxcore.spec import StudySpec
 from services.api import schemas
 from services.api.deps import ContextDep, ServiceDep, WriteAuth
+from services.api.yaml_body import YamlBodyRoute, openapi_yaml_body
 
 router = APIRouter(prefix="/studies", tags=["studies"], responses=schemas.ERROR_RESPONSES)
 
@@ -17,12 +18,18 @@ Limit = Annotated[int, Query(ge=1, le=1000)]
 Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.StudyCreated,
-             dependencies=[WriteAuth], responses=schemas.WRITE_RESPONSES)
 def create_study(spec: StudySpec, service: ServiceDep, ctx: ContextDep) -> schemas.StudyCreated:
-    """Validate a spec, store it and start it; an import-path objective must be under a module
-    prefix of ``CTX_OBJECTIVE_MODULES`` (else 422 on ``objective.name``)."""
+    """Validate a spec, store it and start it. The body is JSON or YAML (``Content-Type:
+    application/yaml``, ``application/x-yaml`` or ``text/yaml``), validated alike; a YAML syntax
+    error is a 422 on ``spec``. An import-path objective must be under a module prefix of
+    ``CTX_OBJECTIVE_MODULES`` (else 422 on ``objective.name``)."""
     return service.create(spec, allowed_modules=ctx.settings.objective_module_prefixes)
+
+
+router.add_api_route("", create_study, methods=["POST"], status_code=status.HTTP_201_CREATED,
+                     response_model=schemas.StudyCreated, dependencies=[WriteAuth],
+                     responses=schemas.WRITE_RESPONSES, route_class_override=YamlBodyRoute,
+                     openapi_extra=openapi_yaml_body("StudySpec"))
 
 
 @router.get("", response_model=schemas.StudiesPublic)
