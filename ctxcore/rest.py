@@ -10,9 +10,22 @@ context names, ``variables`` and ``std`` over the variable names.
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel
+
+from ctxcore.policy import Policy
+
+STUDY_STATUSES = ("queued", "running", "paused", "completed", "failed", "cancelled")
+#: A study in one of these is moving; every other status stays until a user acts.
+ACTIVE_STATUSES = ("queued", "running")
+
+
+def named(names: Sequence[str], values: Sequence[float]) -> dict[str, float]:
+    """``{name: value}`` in the given order."""
+    return {n: float(v) for n, v in zip(names, values, strict=True)}
 
 
 class StudyCreated(BaseModel):
@@ -166,3 +179,17 @@ class StudySummary(BaseModel):
     solutions: list[SolutionPublic]
     seconds: float | None
     spec: dict[str, Any]
+
+
+def policy_answers(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]
+                   ) -> list[PolicyAnswer]:
+    """``/policy``'s answers for ``contexts`` from the numpy policy (what the service serves and
+    ``ctx policy`` prints); :class:`ctxcore.errors.SpecError` on a bad context."""
+    arr = np.asarray(contexts, float)
+    pred = policy.predict(arr)
+    cn, vn = policy.contexts.names, policy.variables.names
+    in_domain = np.atleast_1d(pred.in_domain)
+    return [PolicyAnswer(study_id=study_id, policy_version=policy.version,
+                         context=named(cn, arr[i]), variables=named(vn, pred.mean[i]),
+                         std=named(vn, pred.std[i]), in_domain=bool(in_domain[i]))
+            for i in range(len(arr))]

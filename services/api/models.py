@@ -24,8 +24,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-STUDY_STATUSES = ("queued", "running", "paused", "completed", "failed", "cancelled")
-ACTIVE_STATUSES = ("queued", "running")
+from ctxcore.rest import ACTIVE_STATUSES, STUDY_STATUSES  # noqa: F401 - shared with clients
 
 
 def utcnow() -> dt.datetime:

@@ -10,11 +10,10 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-import numpy as np
-
 from ctxcore.errors import SpecError
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
+from ctxcore.rest import named, policy_answers
 from ctxcore.spec import StudySpec
 from services.api import schemas
 from services.api.errors import Conflict, Invalid, NotFound
@@ -25,10 +24,6 @@ from services.api.models import ACTIVE_STATUSES, EvaluationRow, StudyRow
 from services.api.orchestrator import Orchestrator
 from services.api.policy_cache import PolicyCache
 from services.api.store import Store
-
-
-def _named(names: Sequence[str], values: Sequence[float]) -> dict[str, float]:
-    return {n: float(v) for n, v in zip(names, values, strict=True)}
 
 
 def study_public(row: StudyRow) -> schemas.StudyPublic:
@@ -137,8 +132,8 @@ class StudyService:
                     ) -> schemas.EvaluationPublic:
         runs = len(e.seeds) if e.status == "done" else 0
         return schemas.EvaluationPublic(
-            outer=e.outer, inner=e.inner, kind=e.kind, context=_named(ctx, e.theta),
-            variables=_named(var, e.z), value=e.value, metrics=e.metrics, status=e.status,
+            outer=e.outer, inner=e.inner, kind=e.kind, context=named(ctx, e.theta),
+            variables=named(var, e.z), value=e.value, metrics=e.metrics, status=e.status,
             error=e.error, runs=runs, workers=e.workers or [], started_at=e.started_at,
             finished_at=e.finished_at, seconds=e.seconds)
 
@@ -146,7 +141,7 @@ class StudyService:
         ctx, var = self._names(study_id)
         sols = self.store.solutions(study_id)
         return schemas.SolutionsPublic(data=[schemas.SolutionPublic(
-            outer=s.outer, context=_named(ctx, s.theta), variables=_named(var, s.z))
+            outer=s.outer, context=named(ctx, s.theta), variables=named(var, s.z))
             for s in sols], count=len(sols))
 
     def policy_artifact(self, study_id: str, version: int | None) -> dict:
@@ -241,14 +236,7 @@ def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]
         if len(c) != d:
             raise Invalid(f"contexts.{i}: expected {d} values "
                           f"({', '.join(policy.contexts.names)}), got {len(c)}")
-    arr = np.asarray(contexts, float)
     try:
-        pred = policy.predict(arr)
+        return policy_answers(policy, study_id, contexts)
     except SpecError as exc:
         raise Invalid(f"context: {exc}") from None
-    cn, vn = policy.contexts.names, policy.variables.names
-    in_domain = np.atleast_1d(pred.in_domain)
-    return [schemas.PolicyAnswer(study_id=study_id, policy_version=policy.version,
-                                 context=_named(cn, arr[i]), variables=_named(vn, pred.mean[i]),
-                                 std=_named(vn, pred.std[i]), in_domain=bool(in_domain[i]))
-            for i in range(len(arr))]
