@@ -11,18 +11,17 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 from concurrent import futures
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ctxcore.executors import Executor, ProcessPoolExecutor
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
+from ctxcore.progress import follow
 from ctxcore.spec import StudySpec
 from services.api.main import Engine, start_engine
 from services.api.models import ACTIVE_STATUSES
@@ -117,22 +116,8 @@ class EmbeddedRun:
             self.engine.close()
 
     def _follow(self) -> str:
-        service = self.engine.service
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-        with Progress(*columns, console=self.console) as bar:
-            task = bar.add_task(self.spec.name, total=self.spec.total_evaluations, info="")
-            while True:
-                st = service.get(self.study_id)
-                p = st.progress
-                best = "–" if st.best_value is None else f"{st.best_value:.4g}"
-                bar.update(task, completed=p.evaluations,
-                           description=f"outer {p.outer}/{p.outer_total} inner "
-                                       f"{p.inner}/{p.inner_total}",
-                           info=f"runs {p.simulations}/{p.simulations_total} best {best}")
-                if st.status not in ACTIVE_STATUSES:
-                    return st.status
-                time.sleep(0.25)
+        return follow(lambda: self.engine.service.get(self.study_id), console=self.console,
+                      interval=0.25).status
 
     def _print_policy(self) -> None:
         """The learned policy at each sampled context beside the inner loop's solution there."""
