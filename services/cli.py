@@ -174,6 +174,12 @@ def bench(name: str = typer.Argument(..., help="benchmark name: bench/bench_NAME
     runpy.run_path(str(script), run_name="__main__")
 
 
+# submit, studies, status, pause, resume, cancel, policy, download: against a server over REST
+from services.cli_remote import app as remote_app  # noqa: E402 - after app exists, on purpose
+
+app.add_typer(remote_app)
+
+
 def _register_optional() -> None:
     """Commands whose modules other parts of the project provide."""
     try:
