@@ -12,9 +12,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ctxcore.objectives.cav import CavParams, run_metrics, simulate
-from ctxcore.objectives.cav.plot import plot_trajectory
-
 
 def _pair(text: str, what: str) -> np.ndarray:
     try:
@@ -37,6 +34,10 @@ def sim(
     plot: Path | None = typer.Option(None, "--plot", help="write the first run's profiles (PNG)"),
 ) -> None:
     """Simulate the CAV meeting HDV(s) with the MPC of eq. (14); print eq. (15)'s metrics."""
+    # here, not at the top: every ctx command imports this module (scipy, matplotlib: 0.5 s)
+    from ctxcore.objectives.cav import CavParams, run_metrics, simulate
+    from ctxcore.objectives.cav.plot import plot_trajectory
+
     z = _pair(variables, "--variables")
     theta = _pair(context, "--context")
     params = CavParams(hdvs=hdvs, estimate_online=estimate_online)  # type: ignore[arg-type]
