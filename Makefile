@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install demo demo-synthetic test lint bench clean
+.PHONY: install browser demo demo-synthetic test lint bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
@@ -16,13 +16,25 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The dashboard's browser tests drive Debian's chromium (never a browser downloaded by
+# Playwright; CTX_TEST_CHROMIUM names another). Installed here when missing and we are root.
+CHROMIUM := $(or $(CTX_TEST_CHROMIUM),/usr/bin/chromium)
+browser:
+	@if [ -x "$(CHROMIUM)" ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing Debian's chromium for the dashboard's browser tests"; \
+	  apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium >/dev/null; \
+	else \
+	  echo "$(CHROMIUM) is missing, so the dashboard's browser tests will skip (fail under CI=true): sudo apt-get install --no-install-recommends chromium"; \
+	fi
+
 demo: install
 	$(VENV)/bin/ctx run examples/quickstart.yaml --out runs/quickstart
 
 demo-synthetic: install
 	$(PY) examples/demo_synthetic.py
 
-test: install
+test: install browser
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: install
