@@ -5,6 +5,7 @@ Under ``CI=true`` a missing service FAILS the test that needs it; elsewhere it i
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import socket
@@ -59,9 +60,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def pg_url() -> Iterator[str]:
-    """A scratch PostgreSQL database, dropped afterwards."""
+@contextlib.contextmanager
+def scratch_pg_database() -> Iterator[str]:
+    """A fresh PostgreSQL database (its SQLAlchemy URL), dropped on exit."""
     require_service("PostgreSQL", PG_HOST, PG_PORT)
     import psycopg
 
@@ -69,10 +70,19 @@ def pg_url() -> Iterator[str]:
     with psycopg.connect(f"host={PG_HOST} port={PG_PORT} user=postgres dbname=test",
                          autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
-    yield f"postgresql+psycopg://postgres@{PG_HOST}:{PG_PORT}/{name}"
-    with psycopg.connect(f"host={PG_HOST} port={PG_PORT} user=postgres dbname=test",
-                         autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    try:
+        yield f"postgresql+psycopg://postgres@{PG_HOST}:{PG_PORT}/{name}"
+    finally:
+        with psycopg.connect(f"host={PG_HOST} port={PG_PORT} user=postgres dbname=test",
+                             autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    """A scratch PostgreSQL database, dropped afterwards."""
+    with scratch_pg_database() as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -145,6 +155,21 @@ def wait_serving(base: str, log: Path, proc: subprocess.Popen[bytes] | None = No
         if (proc is not None and proc.poll() is not None) or time.monotonic() > deadline:
             raise AssertionError(f"ctx serve did not start:\n{log.read_text()[-3000:]}")
         time.sleep(0.3)
+
+
+def start_serve(env: dict[str, str], log: Path, timeout: float = 60.0
+                ) -> tuple[subprocess.Popen[bytes], str]:
+    """A real ``ctx serve`` on a free port with ``env``, answering ``/healthz``: the process
+    and its base URL (stop it with ``stop``)."""
+    port = free_port()
+    proc = start_process([CTX, "serve", "--port", str(port), "--log-level", "warning"], env, log)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_serving(base, log, proc, timeout=timeout)
+    except BaseException:
+        stop(proc)
+        raise
+    return proc, base
 
 
 def wait_status(client, study_id: str, statuses: tuple[str, ...] = ("completed", "failed",
