@@ -39,22 +39,13 @@ from typing import Any, Self
 
 import httpx
 
+from ctxcore import rest
 from ctxcore.errors import CtxError
 from ctxcore.policy import Policy, Prediction
-from ctxcore.rest import (
-    EvaluationPublic,
-    EvaluationsPublic,
-    FieldError,
-    SolutionPublic,
-    SolutionsPublic,
-    StudiesPublic,
-    StudyCreated,
-    StudyPublic,
-    StudySummary,
-)
+from ctxcore.rest import FieldError, StudySummary
 
 #: A study's state as the service reports it (``GET /studies/{id}``).
-Study = StudyPublic
+Study = rest.StudyPublic
 
 __all__ = [
     "BadRequest", "ClientError", "Conflict", "Http", "InvalidRequest", "LocalPolicy",
@@ -276,12 +267,12 @@ class StudyClient(_Closing):
             kwargs = {"json": spec.model_dump(mode="json")}
         else:
             raise TypeError(f"spec must be a path, a mapping or a StudySpec, not {type(spec)}")
-        created = StudyCreated.model_validate(self.http.json("POST", "/studies", **kwargs))
+        created = rest.StudyCreated.model_validate(self.http.json("POST", "/studies", **kwargs))
         return self.get(created.id)
 
     def list(self) -> list[Study]:
         """Every study, newest first (every page)."""
-        return [s for page in self._pages("/studies", StudiesPublic) for s in page.data]
+        return [s for page in self._pages("/studies", rest.StudiesPublic) for s in page.data]
 
     def get(self, study_id: str) -> Study:
         """Status, progress, policy version, best value and error of one study."""
@@ -322,15 +313,15 @@ class StudyClient(_Closing):
         """Cancel at once; :class:`Conflict` when already completed, failed or cancelled."""
         return Study.model_validate(self.http.json("POST", f"/studies/{study_id}/cancel"))
 
-    def evaluations(self, study_id: str) -> list[EvaluationPublic]:
+    def evaluations(self, study_id: str) -> list[rest.EvaluationPublic]:
         """Every evaluation in request order (all pages)."""
         path = f"/studies/{study_id}/evaluations"
-        return [e for page in self._pages(path, EvaluationsPublic) for e in page.data]
+        return [e for page in self._pages(path, rest.EvaluationsPublic) for e in page.data]
 
-    def solutions(self, study_id: str) -> list[SolutionPublic]:
+    def solutions(self, study_id: str) -> list[rest.SolutionPublic]:
         """The ``(θ_j, z*_j)`` pairs of the outer loop."""
         body = self.http.json("GET", f"/studies/{study_id}/solutions")
-        return SolutionsPublic.model_validate(body).data
+        return rest.SolutionsPublic.model_validate(body).data
 
     def policy(self, study_id: str, version: int | None = None) -> Policy:
         """The numpy policy (latest or ``version``); :class:`Conflict` before the first."""
