@@ -474,6 +474,19 @@ def test_cli_lifecycle_and_outcome_codes(server: Server, tmp_path: Path) -> None
     assert server.raw.get(f"/studies/{sid}").json()["status"] in ("queued", "running")
     running = server.cli("status", sid)
     assert running.returncode == 0  # reported, not finished
+    # Ctrl-C in a watch: a message, 130, and the study keeps running on the server
+    watch = subprocess.Popen([CTX, "status", sid, "--watch"], cwd=ROOT,
+                             env={**os.environ, "CTX_URL": server.base},
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert watch.stderr.readline().startswith("long ")  # the first progress line
+        watch.send_signal(signal.SIGINT)
+        _, err = watch.communicate(timeout=30)
+    finally:
+        if watch.poll() is None:
+            watch.kill()
+    assert watch.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
+    assert server.raw.get(f"/studies/{sid}").json()["status"] in ("queued", "running")
     cancelled = server.cli("cancel", sid)
     assert cancelled.returncode == 0 and "cancelled" in cancelled.stdout
     assert server.raw.get(f"/studies/{sid}").json()["status"] == "cancelled"
