@@ -167,6 +167,12 @@ class Http:
                  retries: int = 3, backoff: float = 0.25) -> None:
         if retries < 0 or backoff < 0:
             raise ValueError("retries and backoff must be >= 0")
+        try:
+            parsed = httpx.URL(url)
+        except httpx.InvalidURL as exc:
+            raise ClientError(f"{url!r} is not a URL: {exc}") from None
+        if parsed.scheme not in ("http", "https") or not parsed.host:
+            raise ClientError(f"{url!r} is not an http:// or https:// URL of the ctx service")
         self.url = url.rstrip("/")
         self.retries = retries
         self.backoff = backoff
@@ -175,7 +181,8 @@ class Http:
 
     def request(self, method: str, path: str, *, idempotent: bool | None = None,
                 params: Mapping[str, Any] | None = None, **kwargs: Any) -> httpx.Response:
-        """Send, retry as allowed, and return a 2xx response; raise a :class:`ClientError`.
+        """Send, retry as allowed, and return a 2xx response; raise a :class:`ClientError`
+        (a 3xx too: redirects are not followed).
 
         ``idempotent`` defaults to ``True`` for GET and HEAD. ``None`` values in ``params`` are
         left out.
@@ -193,9 +200,9 @@ class Http:
                 unsent = isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)
                 if last or not (idempotent or unsent):
                     raise Unreachable(_transport_message(self.url, exc),
-                                      request=_request_of(exc)) from None
+                                      request=_request_of(exc)) from exc
             else:
-                if response.status_code < 400:
+                if response.is_success:
                     return response
                 if last or not idempotent or response.status_code < 500:
                     raise _error(response)

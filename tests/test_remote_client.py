@@ -279,6 +279,9 @@ def test_unreachable_server_after_retries() -> None:
         assert time.monotonic() - t0 >= 0.2 + 0.4  # both backoffs were waited
     assert issubclass(cc.Unreachable, httpx.TransportError)
     c.close()
+    for bad in ("localhost:8000", "ftp://host", "http://:80"):
+        with pytest.raises(cc.ClientError, match="URL"):
+            StudyClient(bad)
 
 
 class _Peer(BaseHTTPRequestHandler):
@@ -457,7 +460,9 @@ def test_cli_errors_exit_codes_and_messages(server: Server, done: str, tmp_path:
     assert wrongdim.returncode == 2 and "context must have 1 values" in wrongdim.stderr
     gone = server.cli("status", done, "--url", f"http://127.0.0.1:{free_port()}")
     assert gone.returncode == 8 and "cannot reach the ctx service" in gone.stderr
-    for out in (bad, syntax, missing, wrong, unknown, conflict, badctx, gone):
+    badurl = server.cli("status", done, "--url", "localhost:8000")
+    assert badurl.returncode == 2 and "is not an http:// or https:// URL" in badurl.stderr
+    for out in (bad, syntax, missing, wrong, unknown, conflict, badctx, gone, badurl):
         assert out.stderr.startswith("error: "), out.stderr
 
 
