@@ -11,18 +11,17 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 from concurrent import futures
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ctxcore.executors import Executor, ProcessPoolExecutor
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
+from ctxcore.progress import follow
 from ctxcore.spec import StudySpec
 from services.api.main import Engine, start_engine
 from services.api.models import ACTIVE_STATUSES
@@ -117,22 +116,8 @@ class EmbeddedRun:
             self.engine.close()
 
     def _follow(self) -> str:
-        service = self.engine.service
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-        with Progress(*columns, console=self.console) as bar:
-            task = bar.add_task(self.spec.name, total=self.spec.total_evaluations, info="")
-            while True:
-                st = service.get(self.study_id)
-                p = st.progress
-                best = "–" if st.best_value is None else f"{st.best_value:.4g}"
-                bar.update(task, completed=p.evaluations,
-                           description=f"outer {p.outer}/{p.outer_total} inner "
-                                       f"{p.inner}/{p.inner_total}",
-                           info=f"runs {p.simulations}/{p.simulations_total} best {best}")
-                if st.status not in ACTIVE_STATUSES:
-                    return st.status
-                time.sleep(0.25)
+        return follow(lambda: self.engine.service.get(self.study_id), console=self.console,
+                      interval=0.25).status
 
     def _print_policy(self) -> None:
         """The learned policy at each sampled context beside the inner loop's solution there."""
@@ -159,7 +144,7 @@ class EmbeddedRun:
     def _write_surrogate(self) -> None:
         """``surrogate.json``: the final ``Surrogate.to_dict()`` (adaptive #2 of ``ctx evaluate``),
         rebuilt from the stored evaluations and the last checkpoint without refitting."""
-        from services.evaluate import study_surrogate
+        from services.api.service import study_surrogate
 
         try:
             surrogate = study_surrogate(self.engine.store, self.study_id, self.spec)
@@ -171,22 +156,10 @@ class EmbeddedRun:
 
     def _write_outputs(self) -> None:
         store, service = self.engine.store, self.engine.service
-        st = service.get(self.study_id)
         row = store.policy(self.study_id)
         if row is not None:
             (self.out / "policy.json").write_text(json.dumps(row.artifact))
             policy_png(Policy(row.artifact), self.out / "policy.png")
         self._write_surrogate()
-        done = [e for e in service.all_evaluations(self.study_id) if e.value is not None]
-        best = max(done, key=lambda e: self.spec.sign * e.value) if done else None  # type: ignore[operator]
-        summary = {
-            "study_id": self.study_id, "name": self.spec.name, "status": st.status,
-            "error": st.error, "progress": st.progress.model_dump(),
-            "policy_version": st.policy_version,
-            "best": best.model_dump(mode="json") if best else None,
-            "solutions": service.solutions(self.study_id).model_dump(mode="json")["data"],
-            "seconds": (st.finished_at - st.started_at).total_seconds()
-            if st.finished_at and st.started_at else None,
-            "spec": self.spec.model_dump(mode="json"),
-        }
+        summary = service.summary(self.study_id).model_dump(mode="json")
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -10,11 +10,10 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-import numpy as np
-
 from ctxcore.errors import SpecError
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
+from ctxcore.rest import named, policy_answers
 from ctxcore.spec import StudySpec
 from services.api import schemas
 from services.api.errors import Conflict, Invalid, NotFound
@@ -25,10 +24,6 @@ from services.api.models import ACTIVE_STATUSES, EvaluationRow, StudyRow
 from services.api.orchestrator import Orchestrator
 from services.api.policy_cache import PolicyCache
 from services.api.store import Store
-
-
-def _named(names: Sequence[str], values: Sequence[float]) -> dict[str, float]:
-    return {n: float(v) for n, v in zip(names, values, strict=True)}
 
 
 def study_public(row: StudyRow) -> schemas.StudyPublic:
@@ -137,8 +132,8 @@ class StudyService:
                     ) -> schemas.EvaluationPublic:
         runs = len(e.seeds) if e.status == "done" else 0
         return schemas.EvaluationPublic(
-            outer=e.outer, inner=e.inner, kind=e.kind, context=_named(ctx, e.theta),
-            variables=_named(var, e.z), value=e.value, metrics=e.metrics, status=e.status,
+            outer=e.outer, inner=e.inner, kind=e.kind, context=named(ctx, e.theta),
+            variables=named(var, e.z), value=e.value, metrics=e.metrics, status=e.status,
             error=e.error, runs=runs, workers=e.workers or [], started_at=e.started_at,
             finished_at=e.finished_at, seconds=e.seconds)
 
@@ -146,7 +141,7 @@ class StudyService:
         ctx, var = self._names(study_id)
         sols = self.store.solutions(study_id)
         return schemas.SolutionsPublic(data=[schemas.SolutionPublic(
-            outer=s.outer, context=_named(ctx, s.theta), variables=_named(var, s.z))
+            outer=s.outer, context=named(ctx, s.theta), variables=named(var, s.z))
             for s in sols], count=len(sols))
 
     def policy_artifact(self, study_id: str, version: int | None) -> dict:
@@ -158,6 +153,28 @@ class StudyService:
                 raise Conflict(f"study {study_id} has no policy yet")
             raise NotFound(f"study {study_id} has no policy version {version}")
         return row.artifact
+
+    def surrogate(self, study_id: str) -> dict:
+        """The final surrogate ``GP_o`` (``Surrogate.to_dict()``, adaptive #2's input), rebuilt
+        from the stored evaluations and the last checkpoint; 409 before the first one."""
+        row = self._row(study_id)
+        surrogate = study_surrogate(self.store, study_id, StudySpec.model_validate(row.spec))
+        if surrogate is None:
+            raise Conflict(f"study {study_id} has no surrogate yet")
+        return surrogate
+
+    def summary(self, study_id: str) -> schemas.StudySummary:
+        """Status, progress, the best evaluation by the spec's sense, solutions and duration."""
+        st = self.get(study_id)
+        sign = StudySpec.model_validate(st.spec).sign
+        done = [e for e in self.all_evaluations(study_id) if e.value is not None]
+        best = max(done, key=lambda e: sign * e.value) if done else None  # type: ignore[operator]
+        seconds = ((st.finished_at - st.started_at).total_seconds()
+                   if st.finished_at and st.started_at else None)
+        return schemas.StudySummary(
+            study_id=st.id, name=st.name, status=st.status, error=st.error,
+            progress=st.progress, policy_version=st.policy_version, best=best,
+            solutions=self.solutions(study_id).data, seconds=seconds, spec=st.spec)
 
     def plot(self, study_id: str) -> bytes:
         """PNG of the latest policy (see :func:`ctxcore.plots.policy_png`)."""
@@ -197,6 +214,19 @@ class StudyService:
         return self.predict(study_id, [values], version).results[0]
 
 
+def study_surrogate(store: Store, study_id: str, spec: StudySpec) -> dict | None:
+    """The final surrogate of a study (``Surrogate.to_dict()``), rebuilt without refitting from
+    the told evaluations and the checkpoint stored with the last one (``StudyDriver.restore``);
+    ``None`` before the first checkpoint."""
+    from ctxcore.driver import StudyDriver
+
+    obs, checkpoint = store.told_observations(study_id)
+    if not obs or checkpoint is None:
+        return None
+    driver = StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
+    return driver.surrogate.to_dict()
+
+
 def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]
              ) -> list[schemas.PolicyAnswer]:
     d = policy.contexts.dim
@@ -204,14 +234,7 @@ def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]
         if len(c) != d:
             raise Invalid(f"contexts.{i}: expected {d} values "
                           f"({', '.join(policy.contexts.names)}), got {len(c)}")
-    arr = np.asarray(contexts, float)
     try:
-        pred = policy.predict(arr)
+        return policy_answers(policy, study_id, contexts)
     except SpecError as exc:
         raise Invalid(f"context: {exc}") from None
-    cn, vn = policy.contexts.names, policy.variables.names
-    in_domain = np.atleast_1d(pred.in_domain)
-    return [schemas.PolicyAnswer(study_id=study_id, policy_version=policy.version,
-                                 context=_named(cn, arr[i]), variables=_named(vn, pred.mean[i]),
-                                 std=_named(vn, pred.std[i]), in_domain=bool(in_domain[i]))
-            for i in range(len(arr))]
