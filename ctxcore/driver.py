@@ -29,7 +29,8 @@ import numpy as np
 
 from ctxcore.errors import StudyStateError
 from ctxcore.models.solution import SolutionModel
-from ctxcore.models.surrogate import Surrogate
+from ctxcore.models.surrogate import ConstraintModel, Surrogate
+from ctxcore.outcomes import bound, outcome
 from ctxcore.policy import Policy, export_solution_model
 from ctxcore.seeding import derive, sobol
 from ctxcore.spec import StudySpec
@@ -65,6 +66,8 @@ class Observation:
     request: Request
     value: float | None
     variance: float | None = None
+    #: the runs' summary (``ctxcore.executors.summarize_runs``) when outcomes are modelled
+    metrics: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,14 @@ class StudyDriver:
         self.surrogate = Surrogate(self.variables, self.contexts, kernel=sg.kernel,
                                    max_points=sg.max_points, replacement=sg.replacement,
                                    warp=sg.warp, noise=sg.noise)
+        # one GP per constrained outcome, on the same points as the target's
+        self.constraints = [
+            ConstraintModel(Surrogate(self.variables, self.contexts, kernel=sg.kernel,
+                                      max_points=sg.max_points, replacement=sg.replacement,
+                                      noise=sg.noise),
+                            c.op, bound(c, spec.objective.outcomes[c.metric]))
+            for c in spec.objective.parsed_constraints]
+        self._constraint_names = [c.metric for c in spec.objective.parsed_constraints]
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
                                             outputs=sm.outputs, noise=sm.noise,
@@ -176,7 +187,7 @@ class StudyDriver:
             inner = self.spec.inner
             seed = derive(self.spec.seed, "ucb", j, k)
             if inner.acquisition == "qlognei":
-                z = self.surrogate.nei_argmax(theta, seed=seed)
+                z = self.surrogate.nei_argmax(theta, seed=seed, constraints=self.constraints)
             else:
                 z = self.surrogate.ucb_argmax(theta, self._beta(k - n0), seed=seed)
             kind = inner.acquisition
@@ -218,13 +229,14 @@ class StudyDriver:
         return self.contexts.from_unit(grid[int(np.argmax(dist))])
 
     # -- tell ------------------------------------------------------------------------------
-    def tell(self, request: Request, value: float | None,
-             variance: float | None = None) -> TellResult:
+    def tell(self, request: Request, value: float | None, variance: float | None = None,
+             metrics: dict[str, Any] | None = None) -> TellResult:
         """Record the value of the pending request (``None``: the evaluation failed and its
-        point is skipped, never fed to the surrogate) and the variance of that value (the
-        variance of a mean over runs; required with ``surrogate.noise: known``). Refits
-        ``GP_o``; at the end of an inner loop computes ``z*``, refits ``GP_s`` and publishes a
-        new policy."""
+        point is skipped, never fed to the surrogate), the variance of that value (the
+        variance of a mean over runs; required with ``surrogate.noise: known``) and the runs'
+        summary ``metrics`` (required when ``objective.outcomes`` are modelled). Refits every
+        GP of the inner loop; at the end of an inner loop computes ``z*``, refits ``GP_s`` and
+        publishes a new policy."""
         if self._pending is None or request != self._pending:
             raise StudyStateError(
                 f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
@@ -236,10 +248,13 @@ class StudyDriver:
             raise StudyStateError(
                 f"surrogate.noise is 'known' but the variance told is {variance}; tell the "
                 "variance of the value's mean over its runs (ctxcore.executors.value_variance)")
-        self._record(request, value, variance)
+        self._record(request, value, variance, metrics)
         if value is not None:
             self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
                                       request.inner))
+            for name, c in zip(self._constraint_names, self.constraints, strict=True):
+                c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", request.outer,
+                                       request.inner))
         solution = None
         if self._inner >= self.inner_total(self._outer):
             solution = self._finish_outer(restored=None)
@@ -252,17 +267,28 @@ class StudyDriver:
             return "no tell (call ask first)" if not self.done else "nothing (it is complete)"
         return f"(outer {self._pending.outer}, inner {self._pending.inner})"
 
-    def _record(self, request: Request, value: float | None,
-                variance: float | None = None) -> None:
+    def _record(self, request: Request, value: float | None, variance: float | None = None,
+                metrics: dict[str, Any] | None = None) -> None:
         """Apply a told value to the data (no fitting)."""
-        self.history.append(Observation(request, value, variance))
+        if value is not None:  # read every outcome first: a missing metric changes nothing
+            obj = self.spec.objective
+            n = len(request.seeds)
+            target = (value, variance) if obj.target == "value" else \
+                outcome(metrics, obj.target, obj.outcomes[obj.target], n)
+            others = [outcome(metrics, name, obj.outcomes[name], n)
+                      for name in self._constraint_names]
+        self.history.append(Observation(request, value, variance,
+                                        metrics if self.constraints or
+                                        self.spec.objective.target != "value" else None))
         if request.kind == "sobol":
             self._sobol_used += 1
         if value is not None:
             known = self.spec.surrogate.noise == "known"
-            self.surrogate.add(np.array(request.z), np.array(request.theta),
-                               self.spec.sign * value, request.outer,
-                               yvar=variance if known else None)
+            z, theta = np.array(request.z), np.array(request.theta)
+            self.surrogate.add(z, theta, self.spec.sign * target[0], request.outer,
+                               yvar=target[1] if known else None)
+            for (y, var), c in zip(others, self.constraints, strict=True):
+                c.surrogate.add(z, theta, y, request.outer, yvar=var if known else None)
         self._inner += 1
         self._pending = None
 
@@ -300,7 +326,8 @@ class StudyDriver:
             if returns == "best_observed":
                 return self.surrogate.best_observed(j)
             if returns == "best_evaluated_mean":
-                return self.surrogate.best_evaluated_mean(j)
+                return self.surrogate.best_evaluated_mean(j, self.constraints,
+                                                          self.spec.inner.delta)
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
 
     def _publish(self) -> None:
@@ -316,6 +343,9 @@ class StudyDriver:
             "format": CHECKPOINT_FORMAT,
             "n_told": len(self.history),
             "surrogate": self.surrogate.params,
+            "outcomes": {name: c.surrogate.params
+                         for name, c in zip(self._constraint_names, self.constraints,
+                                            strict=True)},
             "solution_model": self.solution_model.params,
             "solutions": [asdict(s) for s in self.solutions],
         }
@@ -334,7 +364,8 @@ class StudyDriver:
         if checkpoint is None:
             for obs in observations:
                 driver._check_matches(driver.ask(), obs.request)
-                driver.tell(driver.ask(), obs.value, obs.variance)  # type: ignore[arg-type]
+                driver.tell(driver.ask(), obs.value, obs.variance,  # type: ignore[arg-type]
+                            obs.metrics)
             return driver
         if checkpoint.get("format") != CHECKPOINT_FORMAT or \
                 checkpoint.get("n_told") != len(observations):
@@ -353,11 +384,13 @@ class StudyDriver:
                     f"{driver.position}")
             if driver._theta is None:
                 driver._theta = np.array(req.theta)
-            driver._record(req, obs.value, obs.variance)
+            driver._record(req, obs.value, obs.variance, obs.metrics)
             if driver._inner >= driver.inner_total(driver._outer):
                 driver._finish_outer(solutions[driver._outer])
         driver._fitting = True
         driver.surrogate.load(checkpoint["surrogate"])
+        for name, c in zip(driver._constraint_names, driver.constraints, strict=True):
+            c.surrogate.load(checkpoint["outcomes"][name])
         driver.solution_model.load(checkpoint["solution_model"])
         if driver.solutions:
             driver._publish()

@@ -78,6 +78,8 @@ class MetricSummary(BaseModel):
     mean: float
     min: float
     max: float
+    #: sample standard deviation over the runs (two runs or more)
+    sd: float | None = None
 
 
 class EvaluationPublic(BaseModel):

@@ -6,6 +6,9 @@ Every field but ``name``, ``objective.name``, ``contexts`` and ``variables`` has
 
 from __future__ import annotations
 
+import math
+import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -26,14 +29,86 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class OutcomeSpec(_Model):
+    """How one per-run metric is aggregated over an evaluation's runs and modelled.
+
+    ``aggregate: mean`` averages the metric; ``rate`` treats it as a 0/1 indicator and uses
+    ``(k + ½) / (n + 1)`` (never exactly 0 or 1, so ``logit`` stays finite). The GP models the
+    transformed aggregate: ``none``, ``log`` (positive metrics spanning orders of magnitude) or
+    ``logit`` (rates).
+    """
+
+    transform: Literal["none", "log", "logit"] = "none"
+    aggregate: Literal["mean", "rate"] = "mean"
+
+
+_CONSTRAINT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=)\s*([-+0-9.eE]+)\s*$")
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """``metric <= bound`` or ``metric >= bound`` on an outcome's aggregate."""
+
+    metric: str
+    op: str  # "<=" or ">="
+    bound: float
+
+    @classmethod
+    def parse(cls, text: str) -> Constraint:
+        m = _CONSTRAINT.match(text)
+        if m is None:
+            raise ValueError(f"{text!r} is not of the form 'metric <= number' or "
+                             "'metric >= number'")
+        try:
+            bound = float(m.group(3))
+        except ValueError:
+            raise ValueError(f"{m.group(3)!r} in {text!r} is not a number") from None
+        if not math.isfinite(bound):
+            raise ValueError(f"the bound of {text!r} must be finite")
+        return cls(m.group(1), m.group(2), bound)
+
+
 class ObjectiveSpec(_Model):
-    """Which objective to evaluate and how many runs make one evaluation ``J(z, θ)``."""
+    """Which objective to evaluate and how many runs make one evaluation ``J(z, θ)``.
+
+    With ``outcomes`` and ``constraints`` the study optimizes the outcome ``target`` subject to
+    the constraints, each outcome modelled by its own GP, instead of a penalty folded into one
+    scalar ``value`` (the paper's formulation, the default).
+    """
 
     name: Annotated[str, Field(min_length=1, max_length=200)]
     params: dict[str, Any] = Field(default_factory=dict)
     simulations: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 20
     batch_size: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 5
     seeds: Literal["common", "independent"] = "common"
+    #: per-run metrics to model, each with its own GP (``value`` needs no entry)
+    outcomes: Annotated[dict[str, OutcomeSpec], Field(max_length=8)] = Field(
+        default_factory=dict)
+    #: the outcome the study optimizes in ``sense``
+    target: Annotated[str, Field(min_length=1, max_length=100)] = "value"
+    #: ``"metric <= number"`` or ``"metric >= number"`` on outcomes' aggregates
+    constraints: Annotated[list[str], Field(max_length=8)] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _outcomes_known(self) -> ObjectiveSpec:
+        if self.target != "value" and self.target not in self.outcomes:
+            raise ValueError(f"target {self.target!r} is not among outcomes "
+                             f"{sorted(self.outcomes)} (or 'value')")
+        for i, text in enumerate(self.constraints):
+            try:
+                c = Constraint.parse(text)
+            except ValueError as exc:
+                raise ValueError(f"constraints.{i}: {exc}") from None
+            if c.metric not in self.outcomes:
+                raise ValueError(f"constraints.{i}: {c.metric!r} is not among outcomes "
+                                 f"{sorted(self.outcomes)}; add it to objective.outcomes")
+            if c.metric == self.target:
+                raise ValueError(f"constraints.{i}: {c.metric!r} is the target")
+        return self
+
+    @property
+    def parsed_constraints(self) -> list[Constraint]:
+        return [Constraint.parse(t) for t in self.constraints]
 
     @model_validator(mode="after")
     def _params_valid(self) -> ObjectiveSpec:
@@ -83,6 +158,8 @@ class InnerSpec(_Model):
     #: curse under noise), ``best_evaluated_mean`` (the evaluated z of this context with the best
     #: posterior mean, Ax's rule under noise).
     returns: Literal["posterior_mean", "best_observed", "best_evaluated_mean"] = "posterior_mean"
+    #: with constraints, z* is a point feasible with probability >= 1 - delta
+    delta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.05
 
 
 class SurrogateSpec(_Model):
@@ -161,6 +238,15 @@ class StudySpec(_Model):
             raise ValueError("outer.sampling 'ipv' with several variables needs "
                              "solution_model.outputs 'independent' (the ICM model cannot be "
                              "conditioned on a fantasy solution)")
+        if self.objective.constraints and (self.inner.acquisition != "qlognei" or
+                                           self.inner.returns != "best_evaluated_mean"):
+            raise ValueError("objective.constraints need inner.acquisition 'qlognei' (UCB "
+                             "cannot weigh feasibility) and inner.returns "
+                             "'best_evaluated_mean' (z* feasible with probability >= 1 - "
+                             "inner.delta)")
+        if self.objective.constraints and self.surrogate.replacement != "fifo":
+            raise ValueError("objective.constraints need surrogate.replacement 'fifo' (every "
+                             "outcome's GP keeps the same points)")
         if self.surrogate.noise == "known" and self.objective.simulations < 2:
             raise ValueError("surrogate.noise 'known' estimates each evaluation's noise from "
                              "its runs: it needs objective.simulations >= 2 (or use 'learned')")

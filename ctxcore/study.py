@@ -115,7 +115,7 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
     t0 = time.perf_counter()
     while (req := driver.ask()) is not None:
         ev = evaluate_request(executor, fn, req, spec.objective.batch_size)
-        driver.tell(req, ev.value, ev.variance)
+        driver.tell(req, ev.value, ev.variance, summarize_runs(ev.runs) if ev.runs else None)
         evaluations.append(ev)
         if progress is not None:
             progress(driver, ev)

@@ -59,3 +59,10 @@ def hangs(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
         _mark(seed)
         time.sleep(60)
     return _BASE(z, theta, seed)
+
+
+def constrained(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    """``(z − θ)²`` with small noise and the outcome ``g = z``: under ``g <= 0.3`` the
+    constrained optimum is ``min(θ, 0.3)`` (policy-quality tests of objective.constraints)."""
+    rng = np.random.default_rng(seed)
+    return {"value": float((z[0] - theta[0]) ** 2 + 0.01 * rng.normal()), "g": float(z[0])}

@@ -6,6 +6,7 @@ CGP-UCB's β against its formula, and the spec errors of bad combinations."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -274,6 +275,14 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
      "surrogate.noise"),
     ({"inner": {"beta_delta": 1.5}}, "inner.beta_delta"),
     ({"inner": {"returns": "best"}}, "inner.returns"),
+    ({"objective": {"outcomes": {"g": {}}, "constraints": ["collision <= 0.001"]},
+      "inner": {"acquisition": "qlognei", "returns": "best_evaluated_mean"}},
+     "objective: constraints.0: 'collision' is not among outcomes"),
+    ({"objective": {"outcomes": {"g": {}}, "constraints": ["g <= 0.3"]}},
+     "objective.constraints need inner.acquisition 'qlognei'"),
+    ({"inner": {"delta": 1.0}}, "inner.delta"),
+    ({"inner": {"delta": 0.0}}, "inner.delta"),
+    ({"objective": {"outcomes": {"g": {"transform": "sqrt"}}}}, "objective.outcomes.g"),
     ({"solution_model": {"outputs": "lmc2"}}, "solution_model.outputs"),
     ({"solution_model": {"noise": "argmax_spread", "kernel": "dkl"}},
      "solution_model.noise"),
@@ -284,36 +293,49 @@ def test_bad_option_combinations_name_the_field(over, field):
          "variables": [{"name": "z", "low": -1, "high": 2}]}
     for k, v in over.items():
         d[k] = {**d[k], **v} if isinstance(v, dict) and k in d else v
-    with pytest.raises(SpecError, match=field.replace(".", r"\.")):
+    with pytest.raises(SpecError, match=re.escape(field)):
         StudySpec.parse(d)
 
 
 
 # -- the service path, on both stores ---------------------------------------------------------
-@pytest.mark.timeout(300)
-def test_known_noise_through_the_service_equals_in_process(db_url):  # noqa: F811
-    """The orchestrator tells each evaluation's variance from its runs and stores the run
-    summary it came from; restoring from SQL tells exactly the same variances, and the served
-    policy equals an in-process run of the same spec."""
+def through_service(url: str, body: dict) -> tuple[dict, list[Observation], dict]:
+    """Run ``body`` to completion in a real app on the store ``url`` (orchestrator thread,
+    batches in process); return the served policy and what the store restores from."""
     from fastapi.testclient import TestClient
-    from service_fixtures import TINY_SPEC, wait_status
+    from service_fixtures import wait_status
 
     from services.api.db import Database
     from services.api.main import create_app
     from services.api.settings import Settings
     from services.api.store import Store
 
-    body = {**TINY_SPEC, "surrogate": {"noise": "known"},
-            "inner": {**TINY_SPEC["inner"], "returns": "best_evaluated_mean"}}
-    with TestClient(create_app(Settings(database_url=db_url, workers=0))) as c:
-        sid = c.post("/studies", json=body).json()["id"]
+    settings = Settings(database_url=url, workers=0,
+                        objective_modules="tests.reliability_objectives")
+    with TestClient(create_app(settings)) as c:
+        r = c.post("/studies", json=body)
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
         assert wait_status(c, sid, timeout=240)["status"] == "completed"
         served = c.get(f"/studies/{sid}/policy").json()
-    db = Database(db_url)
+    db = Database(url)
     try:
         obs, checkpoint = Store(db).told_observations(sid)
     finally:
         db.dispose()
+    return served, obs, checkpoint
+
+
+@pytest.mark.timeout(300)
+def test_known_noise_through_the_service_equals_in_process(db_url):  # noqa: F811
+    """The orchestrator tells each evaluation's variance from its runs and stores the run
+    summary it came from; restoring from SQL tells exactly the same variances, and the served
+    policy equals an in-process run of the same spec."""
+    from service_fixtures import TINY_SPEC
+
+    body = {**TINY_SPEC, "surrogate": {"noise": "known"},
+            "inner": {**TINY_SPEC["inner"], "returns": "best_evaluated_mean"}}
+    served, obs, checkpoint = through_service(db_url, body)
     sp = StudySpec.model_validate(body)
     expected = run_study(sp)
     assert [o.variance for o in obs] == [e.variance for e in expected.evaluations]
@@ -322,6 +344,19 @@ def test_known_noise_through_the_service_equals_in_process(db_url):  # noqa: F81
     for art in (served, restored.policy.artifact):
         assert art["weights"] == expected.policy.artifact["weights"]
         assert art["solutions"] == expected.policy.artifact["solutions"]
+
+
+@pytest.mark.timeout(300)
+def test_constrained_study_through_the_service_equals_in_process(db_url):  # noqa: F811
+    """The orchestrator tells the runs' summary; the constrained study it drives, and the one
+    restored from SQL, equal an in-process run, and every z* is feasible."""
+    sp = constrained_spec()
+    served, obs, checkpoint = through_service(db_url, sp.model_dump(mode="json"))
+    expected = run_study(sp)
+    assert served["weights"] == expected.policy.artifact["weights"]
+    assert StudyDriver.restore(sp, obs, checkpoint).policy.to_json() == \
+        expected.policy.to_json()
+    assert all(z <= 0.3 + 1e-9 for z in np.array(served["solutions"]["variables"]).ravel())
 
 
 # -- the spread of z* as the solution model's noise ------------------------------------------
@@ -381,3 +416,82 @@ def test_argmax_spread_study_restores_exactly():
     obs = [Observation(e.request, e.value) for e in res.evaluations]
     assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
     assert StudyDriver.restore(sp, obs).policy.to_json() == res.policy.to_json()
+
+
+# -- outcomes and constraints -----------------------------------------------------------------
+def test_outcome_aggregates_and_their_variances():
+    from ctxcore.outcomes import bound, outcome
+    from ctxcore.spec import Constraint, OutcomeSpec
+
+    summary = summarize_runs([{"value": 1.0, "safe": 1.0, "t": 2.0},
+                              {"value": 2.0, "safe": 0.0, "t": 8.0},
+                              {"value": 3.0, "safe": 1.0, "t": 5.0},
+                              {"value": 4.0, "safe": 1.0, "t": 5.0}])
+    p = (3 + 0.5) / 5  # (k + ½) / (n + 1)
+    y, var = outcome(summary, "safe", OutcomeSpec(transform="logit", aggregate="rate"), 4)
+    assert y == pytest.approx(math.log(p / (1 - p)))
+    assert var == pytest.approx(p * (1 - p) / 4 / (p * (1 - p)) ** 2)  # delta method
+    y, var = outcome(summary, "t", OutcomeSpec(transform="log"), 4)
+    assert y == pytest.approx(math.log(5.0))
+    assert var == pytest.approx(np.var([2, 8, 5, 5], ddof=1) / 4 / 25.0)
+    assert bound(Constraint("safe", ">=", 0.999), OutcomeSpec(transform="logit")) == \
+        pytest.approx(math.log(0.999 / 0.001))
+    with pytest.raises(StudyStateError, match="no metric 'collision'"):
+        outcome(summary, "collision", OutcomeSpec(), 4)
+
+
+def test_constrained_recommendation_is_feasible_with_probability_1_minus_delta():
+    """f = −(z − 0.5)² and g = z with g <= 0.3: the recommendation is the best evaluated point
+    whose P(g <= 0.3) >= 0.95, never one below that; with no such point, the most probably
+    feasible."""
+    from ctxcore.models.surrogate import ConstraintModel
+
+    zs = np.linspace(-1, 2, 13)
+    target, g = Surrogate(VARS, CTX), Surrogate(VARS, CTX)
+    for z in zs:
+        target.add(np.array([z]), np.array([1.0]), -(z - 0.5) ** 2, 0)
+        g.add(np.array([z]), np.array([1.0]), z, 0)
+    target.fit(0)
+    g.fit(0)
+    c = ConstraintModel(g, "<=", 0.3)
+    best = target.best_evaluated_mean(0, [c], delta=0.05)[0]
+    X = torch.tensor(np.array(target.X))
+    prob = np.exp(c.log_probability(X))
+    assert prob[list(zs).index(best)] >= 0.95
+    feasible = zs[prob >= 0.95]
+    assert best == feasible.max()  # f increases towards 0.5 on the feasible side
+    assert best <= 0.3 + 1e-9
+    # nothing feasible: g >= 5 holds nowhere; the most probably feasible point is z = 2
+    far = ConstraintModel(g, ">=", 5.0)
+    assert target.best_evaluated_mean(0, [far], delta=0.05)[0] == pytest.approx(2.0)
+
+
+def constrained_spec(**inner) -> StudySpec:
+    return StudySpec.model_validate({
+        "name": "c", "objective": {"name": "tests.reliability_objectives:constrained",
+                                   "simulations": 2, "batch_size": 2, "outcomes": {"g": {}},
+                                   "constraints": ["g <= 0.3"]},
+        "contexts": [{"name": "t", "low": 0, "high": 2}],
+        "variables": [{"name": "z", "low": -1, "high": 2}],
+        "outer": {"iterations": 3, "initial": 2},
+        "inner": {"iterations": 4, "initial": 4, "acquisition": "qlognei",
+                  "returns": "best_evaluated_mean", **inner}, "seed": 2})
+
+
+def test_constrained_study_finds_feasible_solutions_and_restores():
+    from reliability_objectives import constrained
+
+    sp = constrained_spec()
+    res = run_study(sp, objective=constrained)
+    for sol in res.solutions:  # feasible, and no worse than the best feasible point evaluated
+        assert sol.z[0] <= 0.3 + 1e-9
+        evaluated = [e.request.z[0] for e in res.evaluations
+                     if e.outer == sol.outer and e.request.z[0] <= 0.3]
+        best_feasible = min(evaluated, key=lambda z: (z - sol.theta[0]) ** 2)
+        assert (sol.z[0] - sol.theta[0]) ** 2 <= (best_feasible - sol.theta[0]) ** 2 + 0.05
+    obs = [Observation(e.request, e.value, e.variance, summarize_runs(e.runs))
+           for e in res.evaluations]
+    assert StudyDriver.restore(sp, obs, res.checkpoint).ask() is None
+    replayed = StudyDriver.restore(sp, obs)
+    assert replayed.policy.to_json() == res.policy.to_json()
+    assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()

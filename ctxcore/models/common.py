@@ -50,6 +50,8 @@ def exact() -> Iterator[None]:
             warnings.filterwarnings("ignore", category=OptimizationWarning)
             warnings.filterwarnings("ignore", message="Optimization failed",
                                     category=RuntimeWarning)
+            # constrained NEI before any feasible point: it is still the acquisition we want
+            warnings.filterwarnings("ignore", message="When all training points are infeasible")
             yield
     finally:
         torch.set_num_threads(before)

@@ -7,13 +7,15 @@ outcomes. Internally it models ``y = sign · J`` so that every acquisition *maxi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from botorch.acquisition import PosteriorMean, UpperConfidenceBound, qLogNoisyExpectedImprovement
-from botorch.models import SingleTaskGP
+from botorch.acquisition.objective import GenericMCObjective
+from botorch.models import ModelListGP, SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
@@ -66,6 +68,30 @@ class AcqOptions:
 
     num_restarts: int = 8
     raw_samples: int = 256
+
+
+@dataclass(frozen=True)
+class ConstraintModel:
+    """A constraint ``g(z, θ) <= bound`` (or ``>=``) on an outcome modelled by its own GP."""
+
+    surrogate: Surrogate
+    op: str  # "<=" or ">="
+    bound: float  # on the surrogate's scale (the outcome's transform)
+
+    def slack(self, Y: torch.Tensor) -> torch.Tensor:
+        """BoTorch's convention: feasible where the value is <= 0."""
+        return Y - self.bound if self.op == "<=" else self.bound - Y
+
+    def log_probability(self, X: torch.Tensor) -> np.ndarray:
+        """``log P(g(x) op bound)`` under the GP's posterior of the outcome's mean at unit rows
+        (logs, so that points far from feasible still rank by how far)."""
+        from scipy.stats import norm
+
+        with torch.no_grad(), exact():
+            post = self.surrogate.model.posterior(X)
+        mu, sd = post.mean.numpy()[:, 0], np.sqrt(post.variance.numpy()[:, 0])
+        z = (self.bound - mu) / np.maximum(sd, 1e-12)
+        return norm.logcdf(z if self.op == "<=" else -z)
 
 
 class Surrogate(HyperparameterBacked):
@@ -177,9 +203,10 @@ class Surrogate(HyperparameterBacked):
         """``argmax_z μ_o(z, θ) + β^½ σ_o(z, θ)`` with θ fixed (paper eq. 6, Alg. 1 line 4)."""
         return self._argmax_at(UpperConfidenceBound(self.model, beta=beta), theta, seed, opts)
 
-    def nei_argmax(self, theta: np.ndarray, seed: int,
-                   opts: AcqOptions = AcqOptions()) -> np.ndarray:
-        """``argmax_z`` of BoTorch's log noisy expected improvement at θ (fixed).
+    def nei_argmax(self, theta: np.ndarray, seed: int, opts: AcqOptions = AcqOptions(),
+                   constraints: Sequence[ConstraintModel] = ()) -> np.ndarray:
+        """``argmax_z`` of BoTorch's log noisy expected improvement at θ (fixed), weighted by
+        the probability of satisfying ``constraints`` (each outcome its own GP).
 
         The incumbent is uncertain, so NEI integrates over the joint posterior of the baseline:
         every z evaluated so far (in any context), placed at θ, pruned to those that may be the
@@ -189,11 +216,21 @@ class Surrogate(HyperparameterBacked):
         t_unit = self.contexts.to_unit(theta)
         zs = np.unique(np.array(self.X)[:, : self.dz], axis=0)
         baseline = np.hstack([zs, np.broadcast_to(t_unit, (len(zs), self.contexts.dim))])
+        sampler = SobolQMCNormalSampler(sample_shape=torch.Size([NEI_SAMPLES]), seed=seed)
         with torch_seed(seed), exact():
+            if constraints:
+                model: Any = ModelListGP(self.model, *[c.surrogate.model for c in constraints])
+                extra: dict[str, Any] = {
+                    "objective": GenericMCObjective(lambda Y, X=None: Y[..., 0]),
+                    "constraints": [
+                        (lambda Y, i=i, c=c: c.slack(Y[..., i + 1]))
+                        for i, c in enumerate(constraints)],
+                }
+            else:
+                model, extra = self.model, {}
             acq = qLogNoisyExpectedImprovement(
-                self.model, X_baseline=torch.tensor(baseline, dtype=DTYPE),
-                sampler=SobolQMCNormalSampler(sample_shape=torch.Size([NEI_SAMPLES]), seed=seed),
-                prune_baseline=True)
+                model, X_baseline=torch.tensor(baseline, dtype=DTYPE), sampler=sampler,
+                prune_baseline=True, **extra)
         return self._argmax_at(acq, theta, seed, opts)
 
     def mean_argmax(self, theta: np.ndarray, seed: int,
@@ -238,12 +275,15 @@ class Surrogate(HyperparameterBacked):
         best = max(idxs, key=lambda i: self.y[i])
         return self.variables.from_unit(self.X[best][: self.dz])
 
-    def best_evaluated_mean(self, outer: int) -> np.ndarray:
-        """The evaluated z of outer iteration ``outer`` with the best posterior mean there.
+    def best_evaluated_mean(self, outer: int, constraints: Sequence[ConstraintModel] = (),
+                            delta: float = 0.05) -> np.ndarray:
+        """The evaluated z of outer iteration ``outer`` with the best posterior mean there,
+        among those feasible with probability ``>= 1 - delta`` when there are constraints.
 
         Under noise the best *observed* value is biased upward (the winner's curse) and the
         posterior-mean argmax is a point never evaluated; the best posterior mean among
-        evaluated points (Ax's default recommendation) is neither.
+        evaluated points (Ax's default recommendation) is neither. When no evaluated point of
+        the context is feasible with that probability, the most probably feasible one.
         """
         idxs = [i for i, o in enumerate(self.outer) if o == outer]
         if not idxs:
@@ -251,7 +291,16 @@ class Surrogate(HyperparameterBacked):
         X = torch.tensor(np.array([self.X[i] for i in idxs]), dtype=DTYPE)
         with torch.no_grad(), exact():
             mean = self.model.posterior(X).mean.numpy()[:, 0]
-        best = idxs[int(np.argmax(mean))]
+        if constraints:
+            logp = np.sum([c.log_probability(X) for c in constraints], axis=0)
+            ok = logp >= np.log1p(-delta)
+            # the best mean among points feasible with probability >= 1 - δ; when there is
+            # none, the point most likely to be feasible
+            pick = (int(np.argmax(np.where(ok, mean, -np.inf))) if ok.any()
+                    else int(np.argmax(logp)))
+        else:
+            pick = int(np.argmax(mean))
+        best = idxs[pick]
         return self.variables.from_unit(self.X[best][: self.dz])
 
     def argmax_spread(self, theta: np.ndarray, outer: int, seed: int, samples: int = 64,

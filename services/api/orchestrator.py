@@ -191,7 +191,7 @@ class StudyRunner(threading.Thread):
         value = None if error is not None else aggregate(runs)
         metrics = summarize_runs(runs) if runs and error is None else None
         with _MODEL_LOCK:
-            told = driver.tell(req, value, value_variance(metrics, len(runs)))
+            told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
         if value is not None and (best is None or spec.sign * value > spec.sign * best):
             best = value
         solution = policy = None

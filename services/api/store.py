@@ -164,7 +164,8 @@ class Store:
         ``StudyDriver.restore`` takes."""
         told = self.told_evaluations(study_id)
         obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
-                                   e.kind), e.value, value_variance(e.metrics, len(e.seeds)))
+                                   e.kind), e.value, value_variance(e.metrics, len(e.seeds)),
+                           e.metrics)
                for e in told]
         return obs, (told[-1].checkpoint if told else None)
 

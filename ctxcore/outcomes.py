@@ -1,0 +1,69 @@
+"""Outcomes: the per-run metrics a study models besides (or instead of) its scalar ``value``.
+
+An evaluation's runs are summarized once (:func:`ctxcore.executors.summarize_runs`: mean, min,
+max and sd of every metric, in seed order); an outcome is read from that summary, so a study
+restored from SQL sees exactly the numbers the uninterrupted one saw. Each outcome is aggregated
+(``mean``, or ``rate`` of a 0/1 indicator smoothed to ``(k + ½) / (n + 1)``) and transformed
+(``none``, ``log``, ``logit``) before its GP sees it; the variance of the aggregate goes through
+the transform to first order (the delta method) for ``surrogate.noise: known``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+from ctxcore.errors import StudyStateError
+from ctxcore.spec import Constraint, OutcomeSpec
+
+#: Aggregates are clipped into ``[TINY, 1 - TINY]`` for ``logit`` and above ``TINY`` for ``log``.
+TINY = 1e-9
+
+
+def transform(kind: str, x: float) -> float:
+    """The GP's scale of an aggregate (also applied to a constraint's bound)."""
+    if kind == "log":
+        return math.log(max(x, TINY))
+    if kind == "logit":
+        p = min(max(x, TINY), 1.0 - TINY)
+        return math.log(p / (1.0 - p))
+    return x
+
+
+def _slope(kind: str, x: float) -> float:
+    if kind == "log":
+        return 1.0 / max(x, TINY)
+    if kind == "logit":
+        p = min(max(x, TINY), 1.0 - TINY)
+        return 1.0 / (p * (1.0 - p))
+    return 1.0
+
+
+def outcome(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: OutcomeSpec,
+            n_runs: int) -> tuple[float, float | None]:
+    """``(transformed aggregate, its variance or None)`` of metric ``name`` over ``n_runs``.
+
+    Raises:
+        StudyStateError: the runs did not report the metric.
+    """
+    if summary is None or name not in summary:
+        have = sorted(summary or {})
+        raise StudyStateError(f"the objective's runs report no metric {name!r} (they report "
+                              f"{have}); fix objective.outcomes or the objective")
+    stats = summary[name]
+    mean = float(stats["mean"])
+    if spec.aggregate == "rate":
+        k = mean * n_runs
+        agg = (k + 0.5) / (n_runs + 1.0)
+        var: float | None = agg * (1.0 - agg) / n_runs
+    else:
+        agg = mean
+        sd = stats.get("sd")
+        var = None if sd is None or n_runs < 2 else float(sd) ** 2 / n_runs
+    y = transform(spec.transform, agg)
+    return y, None if var is None else var * _slope(spec.transform, agg) ** 2
+
+
+def bound(constraint: Constraint, spec: OutcomeSpec) -> float:
+    """The constraint's bound on the GP's (transformed) scale."""
+    return transform(spec.transform, constraint.bound)
