@@ -111,13 +111,12 @@ class StudyDriver:
                                    max_points=sg.max_points, replacement=sg.replacement,
                                    warp=sg.warp, noise=sg.noise)
         # one GP per constrained outcome, on the same points as the target's
-        self.constraints = [
-            ConstraintModel(Surrogate(self.variables, self.contexts, kernel=sg.kernel,
-                                      max_points=sg.max_points, replacement=sg.replacement,
-                                      noise=sg.noise),
-                            c.op, bound(c, spec.objective.outcomes[c.metric]))
-            for c in spec.objective.parsed_constraints]
-        self._constraint_names = [c.metric for c in spec.objective.parsed_constraints]
+        self.constraints: dict[str, ConstraintModel] = {
+            c.metric: ConstraintModel(
+                Surrogate(self.variables, self.contexts, kernel=sg.kernel,
+                          max_points=sg.max_points, replacement=sg.replacement, noise=sg.noise),
+                c.op, bound(c, spec.objective.outcomes[c.metric]))
+            for c in spec.objective.parsed_constraints}
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
                                             outputs=sm.outputs, noise=sm.noise,
@@ -187,7 +186,8 @@ class StudyDriver:
             inner = self.spec.inner
             seed = derive(self.spec.seed, "ucb", j, k)
             if inner.acquisition == "qlognei":
-                z = self.surrogate.nei_argmax(theta, seed=seed, constraints=self.constraints)
+                z = self.surrogate.nei_argmax(theta, seed=seed,
+                                              constraints=list(self.constraints.values()))
             else:
                 z = self.surrogate.ucb_argmax(theta, self._beta(k - n0), seed=seed)
             kind = inner.acquisition
@@ -252,7 +252,7 @@ class StudyDriver:
         if value is not None:
             self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
                                       request.inner))
-            for name, c in zip(self._constraint_names, self.constraints, strict=True):
+            for name, c in self.constraints.items():
                 c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", request.outer,
                                        request.inner))
         solution = None
@@ -275,8 +275,7 @@ class StudyDriver:
             n = len(request.seeds)
             target = (value, variance) if obj.target == "value" else \
                 outcome(metrics, obj.target, obj.outcomes[obj.target], n)
-            others = [outcome(metrics, name, obj.outcomes[name], n)
-                      for name in self._constraint_names]
+            others = [outcome(metrics, name, obj.outcomes[name], n) for name in self.constraints]
         self.history.append(Observation(request, value, variance,
                                         metrics if self.constraints or
                                         self.spec.objective.target != "value" else None))
@@ -287,7 +286,7 @@ class StudyDriver:
             z, theta = np.array(request.z), np.array(request.theta)
             self.surrogate.add(z, theta, self.spec.sign * target[0], request.outer,
                                yvar=target[1] if known else None)
-            for (y, var), c in zip(others, self.constraints, strict=True):
+            for (y, var), c in zip(others, self.constraints.values(), strict=True):
                 c.surrogate.add(z, theta, y, request.outer, yvar=var if known else None)
         self._inner += 1
         self._pending = None
@@ -326,7 +325,7 @@ class StudyDriver:
             if returns == "best_observed":
                 return self.surrogate.best_observed(j)
             if returns == "best_evaluated_mean":
-                return self.surrogate.best_evaluated_mean(j, self.constraints,
+                return self.surrogate.best_evaluated_mean(j, list(self.constraints.values()),
                                                           self.spec.inner.delta)
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
 
@@ -343,9 +342,7 @@ class StudyDriver:
             "format": CHECKPOINT_FORMAT,
             "n_told": len(self.history),
             "surrogate": self.surrogate.params,
-            "outcomes": {name: c.surrogate.params
-                         for name, c in zip(self._constraint_names, self.constraints,
-                                            strict=True)},
+            "outcomes": {name: c.surrogate.params for name, c in self.constraints.items()},
             "solution_model": self.solution_model.params,
             "solutions": [asdict(s) for s in self.solutions],
         }
@@ -389,7 +386,7 @@ class StudyDriver:
                 driver._finish_outer(solutions[driver._outer])
         driver._fitting = True
         driver.surrogate.load(checkpoint["surrogate"])
-        for name, c in zip(driver._constraint_names, driver.constraints, strict=True):
+        for name, c in driver.constraints.items():
             c.surrogate.load(checkpoint["outcomes"][name])
         driver.solution_model.load(checkpoint["solution_model"])
         if driver.solutions:

@@ -104,6 +104,15 @@ class ObjectiveSpec(_Model):
                                  f"{sorted(self.outcomes)}; add it to objective.outcomes")
             if c.metric == self.target:
                 raise ValueError(f"constraints.{i}: {c.metric!r} is the target")
+            if self.outcomes[c.metric].aggregate == "rate":
+                # the smoothed rate of n runs lies in [½/(n+1), (n+½)/(n+1)]
+                n = self.simulations
+                lo, hi = 0.5 / (n + 1), (n + 0.5) / (n + 1)
+                if (c.op == ">=" and c.bound > hi) or (c.op == "<=" and c.bound < lo):
+                    raise ValueError(
+                        f"constraints.{i}: {text!r} cannot hold for any evaluation: the rate "
+                        f"of {n} runs, smoothed as (k + 1/2)/(n + 1), lies in [{lo:.4g}, "
+                        f"{hi:.4g}]; raise objective.simulations or loosen the bound")
         return self
 
     @property

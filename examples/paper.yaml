@@ -17,6 +17,6 @@ variables:
 outer: {iterations: 30, initial: 5, sampling: logdet}
 inner: {iterations: 30, initial: 5, acquisition: ucb, beta: 100.0, beta_decay: 1.0,
         returns: posterior_mean}
-surrogate: {kernel: matern32, max_points: 600, replacement: fifo}
-solution_model: {kernel: matern32}
+surrogate: {kernel: matern32, max_points: 600, replacement: fifo, noise: learned}
+solution_model: {kernel: matern32, outputs: icm, noise: learned}
 seed: 0

@@ -45,16 +45,10 @@ def spec(**over) -> StudySpec:
 
 
 # -- known noise ----------------------------------------------------------------------------
-def test_known_noise_posterior_equals_closed_form():
-    """μ = c + K*(K + diag(σ²_i))⁻¹(Y − c), var = s² − K*(K + diag σ²)⁻¹K*ᵀ with the told
-    variances (standardized) on the diagonal, not a learned noise."""
-    s = Surrogate(VARS, CTX, noise="known")
-    rng = np.random.default_rng(0)
-    yvar = rng.uniform(0.001, 0.3, 20)
-    for v in yvar:
-        z, t = VARS.from_unit(rng.random(1)), CTX.from_unit(rng.random(1))
-        s.add(z, t, -float((z[0] - np.sin(t[0])) ** 2) + math.sqrt(v) * rng.normal(), 0, yvar=v)
-    s.fit(seed=1)
+def closed_form_posterior(s: Surrogate, yvar: np.ndarray, Xs: np.ndarray):
+    """Eq. (1) with the told variances on the diagonal, from the fitted hyperparameters of a
+    1-z, 1-θ surrogate: ``μ = c + K*(K + diag σ²)⁻¹(Y − c)``, ``var = s² − K*(K + diag σ²)⁻¹K*ᵀ``
+    in standardized units, returned in the units of ``s.y`` at unit-cube rows ``Xs``."""
     m = s.model
     ls_z = m.covar_module.base_kernel.kernels[0].lengthscale.detach().numpy().ravel()
     ls_t = m.covar_module.base_kernel.kernels[1].lengthscale.detach().numpy().ravel()
@@ -67,14 +61,28 @@ def test_known_noise_posterior_equals_closed_form():
     def k(a, b):
         return scale * matern32(a[:, :1], b[:, :1], ls_z) * matern32(a[:, 1:], b[:, 1:], ls_t)
 
-    A = k(X, X) + np.diag(yvar / y_std**2)  # the told variances, standardized
-    Xs = np.random.default_rng(5).random((7, 2))
+    A = k(X, X) + np.diag(np.asarray(yvar) / y_std**2)  # the told variances, standardized
     Ks = k(Xs, X)
     mu = const + Ks @ np.linalg.solve(A, Y - const)
     var = scale - np.einsum("ij,ji->i", Ks, np.linalg.solve(A, Ks.T))
+    return y.mean() + y_std * mu, y_std**2 * var
+
+
+def test_known_noise_posterior_equals_closed_form():
+    """μ = c + K*(K + diag(σ²_i))⁻¹(Y − c), var = s² − K*(K + diag σ²)⁻¹K*ᵀ with the told
+    variances (standardized) on the diagonal, not a learned noise."""
+    s = Surrogate(VARS, CTX, noise="known")
+    rng = np.random.default_rng(0)
+    yvar = rng.uniform(0.001, 0.3, 20)
+    for v in yvar:
+        z, t = VARS.from_unit(rng.random(1)), CTX.from_unit(rng.random(1))
+        s.add(z, t, -float((z[0] - np.sin(t[0])) ** 2) + math.sqrt(v) * rng.normal(), 0, yvar=v)
+    s.fit(seed=1)
+    Xs = np.random.default_rng(5).random((7, 2))
+    mu, var = closed_form_posterior(s, yvar, Xs)
     mean, variance = s.predict(VARS.from_unit(Xs[:, :1]), CTX.from_unit(Xs[:, 1:]))
-    np.testing.assert_allclose(mean, y.mean() + y_std * mu, rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(variance, y_std**2 * var, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(mean, mu, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(variance, var, rtol=1e-6, atol=1e-12)
 
 
 def test_value_variance_is_sd_squared_over_n():
@@ -126,16 +134,7 @@ def test_best_evaluated_mean_avoids_the_lucky_outlier():
     assert best in zs
     assert abs(best - 0.5) == pytest.approx(np.abs(zs - 0.5).min())
     # the closed-form posterior mean at the evaluated points (told variances on the diagonal)
-    m = s.model
-    ls_z = m.covar_module.base_kernel.kernels[0].lengthscale.detach().numpy().ravel()
-    ls_t = m.covar_module.base_kernel.kernels[1].lengthscale.detach().numpy().ravel()
-    scale = float(m.covar_module.outputscale.detach())
-    const = float(m.mean_module.constant.detach())
-    X, y = np.array(s.X), np.asarray(s.y)
-    Y = (y - y.mean()) / y.std(ddof=1)
-    K = scale * matern32(X[:, :1], X[:, :1], ls_z) * matern32(X[:, 1:], X[:, 1:], ls_t)
-    yvar = np.where(np.isclose(zs, 2.0), 1.0, 1e-4) / y.std(ddof=1) ** 2
-    mu = const + K @ np.linalg.solve(K + np.diag(yvar), Y - const)
+    mu, _ = closed_form_posterior(s, np.where(np.isclose(zs, 2.0), 1.0, 1e-4), np.array(s.X))
     assert best == zs[int(np.argmax(mu))]
 
 
@@ -280,6 +279,10 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
      "objective: constraints.0: 'collision' is not among outcomes"),
     ({"objective": {"outcomes": {"g": {}}, "constraints": ["g <= 0.3"]}},
      "objective.constraints need inner.acquisition 'qlognei'"),
+    ({"objective": {"outcomes": {"safe": {"transform": "logit", "aggregate": "rate"}},
+                    "constraints": ["safe >= 0.999"], "simulations": 20},
+      "inner": {"acquisition": "qlognei", "returns": "best_evaluated_mean"}},
+     "constraints.0: 'safe >= 0.999' cannot hold for any evaluation"),
     ({"inner": {"delta": 1.0}}, "inner.delta"),
     ({"inner": {"delta": 0.0}}, "inner.delta"),
     ({"objective": {"outcomes": {"g": {"transform": "sqrt"}}}}, "objective.outcomes.g"),
