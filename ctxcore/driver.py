@@ -143,7 +143,7 @@ class StudyDriver:
     # -- progress --------------------------------------------------------------------------
     def inner_total(self, outer: int) -> int:
         """Evaluations in the inner loop of outer iteration ``outer``."""
-        return self.spec.inner.iterations + (self.spec.inner.initial if outer == 0 else 0)
+        return self.spec.inner_total(outer)
 
     @property
     def done(self) -> bool:
@@ -179,6 +179,12 @@ class StudyDriver:
             self._theta = self._next_context(j)
         theta = self._theta
         n0 = self.spec.inner.initial if j == 0 else 0
+        if k >= n0 + self.spec.inner.iterations and self.surrogate.n > 0:  # confirmations
+            z = self._confirm_candidate(j)
+            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
+                          for r in range(self.spec.objective.simulations))
+            return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds,
+                           "confirm")
         if k < n0 or self.surrogate.n == 0:
             z = self.variables.from_unit(self._sobol_z[self._sobol_used % len(self._sobol_z)])
             kind = "sobol"
@@ -193,6 +199,22 @@ class StudyDriver:
             kind = inner.acquisition
         return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), self._seeds(j, k),
                        kind)
+
+    def _confirm_candidate(self, j: int) -> np.ndarray:
+        """The evaluated z of context ``j`` that ranks best (posterior mean, feasible first)
+        among those not confirmed yet; the best one again once every point is confirmed."""
+        confirmed = [self.variables.to_unit(o.request.z) for o in self.history
+                     if o.request.outer == j and o.request.kind == "confirm"]
+        ranked = self.surrogate.rank_evaluated(j, list(self.constraints.values()),
+                                               self.spec.inner.delta)
+        if not ranked:  # every evaluation of this context failed: the posterior-mean argmax
+            return self.surrogate.mean_argmax(self._theta, seed=derive(self.spec.seed,
+                                                                       "confirm-argmax", j))
+        for z in ranked:  # the same point up to rounding through the unit cube
+            u = self.variables.to_unit(z)
+            if not any(np.allclose(u, c, rtol=0.0, atol=1e-9) for c in confirmed):
+                return z
+        return ranked[0]
 
     def _beta(self, step: int) -> float:
         """UCB's β at acquisition step ``step`` of the current inner loop (0-based)."""

@@ -169,6 +169,10 @@ class InnerSpec(_Model):
     returns: Literal["posterior_mean", "best_observed", "best_evaluated_mean"] = "posterior_mean"
     #: with constraints, z* is a point feasible with probability >= 1 - delta
     delta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] = 0.05
+    #: after the acquisition steps of a context, re-evaluate its ``confirm`` most promising
+    #: evaluated points (best posterior mean first) on fresh seeds before z* is chosen; counted
+    #: in the budget and stored as evaluations of kind ``confirm``
+    confirm: Annotated[int, Field(ge=0, le=20)] = 0
 
 
 class SurrogateSpec(_Model):
@@ -274,10 +278,18 @@ class StudySpec(_Model):
         """+1 to maximize, −1 to minimize: the internal models always maximize ``sign·J``."""
         return 1.0 if self.sense == "maximize" else -1.0
 
+    def inner_total(self, outer: int) -> int:
+        """Evaluations in the inner loop of outer iteration ``outer``: its acquisition steps
+        and confirmations, plus the Sobol points of the first context."""
+        return (self.inner.iterations + self.inner.confirm
+                + (self.inner.initial if outer == 0 else 0))
+
     @property
     def total_evaluations(self) -> int:
-        """Evaluations the study makes: the first context's Sobol points plus every UCB step."""
-        return self.inner.initial + self.outer.iterations * self.inner.iterations
+        """Evaluations the study makes: the first context's Sobol points plus every
+        acquisition step and confirmation."""
+        return self.inner.initial + self.outer.iterations * (self.inner.iterations +
+                                                              self.inner.confirm)
 
     @classmethod
     def parse(cls, data: Any) -> StudySpec:

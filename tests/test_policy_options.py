@@ -302,9 +302,10 @@ def test_bad_option_combinations_name_the_field(over, field):
 
 
 # -- the service path, on both stores ---------------------------------------------------------
-def through_service(url: str, body: dict) -> tuple[dict, list[Observation], dict]:
+def through_service(url: str, body: dict) -> tuple[dict, list[Observation], dict, dict]:
     """Run ``body`` to completion in a real app on the store ``url`` (orchestrator thread,
-    batches in process); return the served policy and what the store restores from."""
+    batches in process); return the served policy, what the store restores from, and the
+    study."""
     from fastapi.testclient import TestClient
     from service_fixtures import wait_status
 
@@ -319,14 +320,15 @@ def through_service(url: str, body: dict) -> tuple[dict, list[Observation], dict
         r = c.post("/studies", json=body)
         assert r.status_code == 201, r.text
         sid = r.json()["id"]
-        assert wait_status(c, sid, timeout=240)["status"] == "completed"
+        study = wait_status(c, sid, timeout=240)
+        assert study["status"] == "completed", study
         served = c.get(f"/studies/{sid}/policy").json()
     db = Database(url)
     try:
         obs, checkpoint = Store(db).told_observations(sid)
     finally:
         db.dispose()
-    return served, obs, checkpoint
+    return served, obs, checkpoint, study
 
 
 @pytest.mark.timeout(300)
@@ -337,10 +339,13 @@ def test_known_noise_through_the_service_equals_in_process(db_url):  # noqa: F81
     from service_fixtures import TINY_SPEC
 
     body = {**TINY_SPEC, "surrogate": {"noise": "known"},
-            "inner": {**TINY_SPEC["inner"], "returns": "best_evaluated_mean"}}
-    served, obs, checkpoint = through_service(db_url, body)
+            "inner": {**TINY_SPEC["inner"], "returns": "best_evaluated_mean", "confirm": 1}}
+    served, obs, checkpoint, study = through_service(db_url, body)
     sp = StudySpec.model_validate(body)
     expected = run_study(sp)
+    progress = study["progress"]  # confirmations counted in the totals
+    assert progress["evaluations"] == progress["evaluations_total"] == sp.total_evaluations
+    assert [o.request.kind for o in obs].count("confirm") == sp.outer.iterations
     assert [o.variance for o in obs] == [e.variance for e in expected.evaluations]
     assert all(v is not None and v > 0 for v in (o.variance for o in obs))
     restored = StudyDriver.restore(sp, obs, checkpoint)
@@ -354,7 +359,7 @@ def test_constrained_study_through_the_service_equals_in_process(db_url):  # noq
     """The orchestrator tells the runs' summary; the constrained study it drives, and the one
     restored from SQL, equal an in-process run, and every z* is feasible."""
     sp = constrained_spec()
-    served, obs, checkpoint = through_service(db_url, sp.model_dump(mode="json"))
+    served, obs, checkpoint, _ = through_service(db_url, sp.model_dump(mode="json"))
     expected = run_study(sp)
     assert served["weights"] == expected.policy.artifact["weights"]
     assert StudyDriver.restore(sp, obs, checkpoint).policy.to_json() == \
@@ -498,3 +503,41 @@ def test_constrained_study_finds_feasible_solutions_and_restores():
     replayed = StudyDriver.restore(sp, obs)
     assert replayed.policy.to_json() == res.policy.to_json()
     assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
+
+
+# -- confirmations ----------------------------------------------------------------------------
+def test_confirm_reevaluates_the_best_candidates_on_fresh_seeds():
+    sp = spec(objective={"simulations": 2, "batch_size": 2},
+              inner={"returns": "best_evaluated_mean", "confirm": 2})
+    driver = StudyDriver(sp)
+    f = get("synthetic.quadratic1d").objective()
+    told = []
+    while (req := driver.ask()) is not None:
+        if req.kind == "confirm":
+            prior = [o for o in driver.history if o.request.outer == req.outer
+                     and o.request.kind == "confirm"]
+            # the best-ranked evaluated point of this context not confirmed yet
+            ranked = driver.surrogate.rank_evaluated(req.outer)
+            done = [o.request.z for o in prior]
+            expected = next(z for z in ranked
+                            if not any(np.allclose(z, d, atol=1e-9) for d in done))
+            np.testing.assert_allclose(req.z, expected, atol=1e-12)
+            assert any(np.allclose(req.z, o.request.z, atol=1e-9) for o in driver.history
+                       if o.request.outer == req.outer and o.request.kind != "confirm")
+        runs = [f(np.array(req.z), np.array(req.theta), s) for s in req.seeds]
+        driver.tell(req, aggregate(runs))
+        told.append(Observation(req, aggregate(runs)))
+    assert len(told) == sp.total_evaluations == 3 + 3 * (3 + 2)
+    confirms = [o.request for o in told if o.request.kind == "confirm"]
+    assert len(confirms) == 3 * 2
+    other_seeds = {s for o in told if o.request.kind != "confirm" for s in o.request.seeds}
+    all_confirm_seeds = [s for r in confirms for s in r.seeds]
+    assert len(set(all_confirm_seeds)) == len(all_confirm_seeds)  # fresh each time
+    assert not set(all_confirm_seeds) & other_seeds
+    # the two confirmations of one context are two different points
+    for j in range(3):
+        a, b = [r.z for r in confirms if r.outer == j]
+        assert not np.allclose(a, b)
+    assert StudyDriver.restore(sp, told).policy.to_json() == driver.policy.to_json()
+    assert StudyDriver.restore(sp, told, driver.checkpoint()).policy.to_json() == \
+        driver.policy.to_json()

@@ -285,23 +285,36 @@ class Surrogate(HyperparameterBacked):
         evaluated points (Ax's default recommendation) is neither. When no evaluated point of
         the context is feasible with that probability, the most probably feasible one.
         """
+        ranked = self.rank_evaluated(outer, constraints, delta)
+        if not ranked:
+            raise NotFittedError(f"no observation left for outer iteration {outer}")
+        return ranked[0]
+
+    def rank_evaluated(self, outer: int, constraints: Sequence[ConstraintModel] = (),
+                       delta: float = 0.05) -> list[np.ndarray]:
+        """The distinct evaluated z of outer iteration ``outer``, best first: by posterior
+        mean, and with constraints the points feasible with probability ``>= 1 - delta`` first
+        (by mean), then the others by their probability of being feasible."""
         idxs = [i for i, o in enumerate(self.outer) if o == outer]
         if not idxs:
-            raise NotFittedError(f"no observation left for outer iteration {outer}")
+            return []
         X = torch.tensor(np.array([self.X[i] for i in idxs]), dtype=DTYPE)
         with torch.no_grad(), exact():
             mean = self.model.posterior(X).mean.numpy()[:, 0]
         if constraints:
             logp = np.sum([c.log_probability(X) for c in constraints], axis=0)
             ok = logp >= np.log1p(-delta)
-            # the best mean among points feasible with probability >= 1 - δ; when there is
-            # none, the point most likely to be feasible
-            pick = (int(np.argmax(np.where(ok, mean, -np.inf))) if ok.any()
-                    else int(np.argmax(logp)))
+            key = [(0, -m) if f else (1, -lp) for m, lp, f in zip(mean, logp, ok, strict=True)]
         else:
-            pick = int(np.argmax(mean))
-        best = idxs[pick]
-        return self.variables.from_unit(self.X[best][: self.dz])
+            key = [(0, -m) for m in mean]
+        out: list[np.ndarray] = []
+        seen: list[np.ndarray] = []  # unit rows; a re-evaluated z is one candidate
+        for i in sorted(range(len(idxs)), key=lambda i: (key[i], i)):
+            u = self.X[idxs[i]][: self.dz]
+            if not any(np.allclose(u, v, rtol=0.0, atol=1e-9) for v in seen):
+                seen.append(u)
+                out.append(self.variables.from_unit(u))
+        return out
 
     def argmax_spread(self, theta: np.ndarray, outer: int, seed: int, samples: int = 64,
                       candidates: int = 256) -> np.ndarray:

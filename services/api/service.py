@@ -30,7 +30,10 @@ def study_public(row: StudyRow) -> schemas.StudyPublic:
     """The public view of a study row, with its progress."""
     spec = row.spec
     outer_total = int(spec["outer"]["iterations"])
-    inner_k, inner_n0 = int(spec["inner"]["iterations"]), int(spec["inner"]["initial"])
+    # the stored spec's own counts (StudySpec.inner_total/total_evaluations without
+    # re-validating it, which would import the objective's module on every listing)
+    inner_n0 = int(spec["inner"]["initial"])
+    inner_k = int(spec["inner"]["iterations"]) + int(spec["inner"].get("confirm", 0))
     j = min(row.current_outer, outer_total - 1)
     complete = row.current_outer >= outer_total
     inner_total = inner_k + (inner_n0 if j == 0 else 0)
