@@ -71,7 +71,7 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
                                "outer": {"sampling": rule}}
-       for rule in ("trace", "ipv", "random", "grid")},
+       for rule in ("trace", "ipv", "regret", "random", "grid")},
 }
 
 SUITES: dict[str, list[tuple[str, str, str]]] = {
@@ -80,7 +80,7 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
                   for c in ("paper", "new", "independent", "best_evaluated_mean", "qlognei",
                             "independent_spread")],
     "sampling": [("synthetic.nonsmooth_reference", "10x8", f"independent_{rule}")
-                 for rule in ("random", "ipv", "trace", "grid")],
+                 for rule in ("random", "ipv", "regret", "trace", "grid")],
     "objectives": [(o, "10x8", c) for o in OBJECTIVES[1:]
                    for c in ("paper", "independent", "qlognei", "independent_spread")],
     "ablation": [(o, "10x8", c) for o in OBJECTIVES
@@ -246,7 +246,8 @@ def cmd_report() -> None:
                     f"{_ratio(cn)} | {_wins(cn)} | {secs:.0f} |")
     # context sampling: each rule against random, paired
     names = {"independent": "logdet", "independent_trace": "trace", "independent_ipv": "ipv",
-             "independent_grid": "grid", "independent_random": "random"}
+             "independent_regret": "regret", "independent_grid": "grid",
+             "independent_random": "random"}
     samp = [r for r in rows if r["config"] in names and r["budget"] == "10x8"]
     objs = sorted({r["objective"] for r in samp if r["config"] == "independent_random"},
                   key=OBJECTIVES.index)

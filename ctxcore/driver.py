@@ -37,6 +37,9 @@ from ctxcore.spec import StudySpec
 
 CHECKPOINT_FORMAT = 1
 
+#: Candidate contexts and z of ``outer.sampling: regret``.
+REGRET_CONTEXTS, REGRET_Z = 128, 128
+
 
 @dataclass(frozen=True)
 class Request:
@@ -233,10 +236,41 @@ class StudyDriver:
         if outer.sampling in ("logdet", "trace", "ipv"):
             return self.solution_model.next_context(outer.sampling,
                                                     seed=derive(self.spec.seed, "outer", j))
+        if outer.sampling == "regret":
+            return self._regret_context(j)
         if outer.sampling == "random":
             rng = np.random.default_rng(derive(self.spec.seed, "random-context", j))
             return self.contexts.from_unit(rng.random(self.contexts.dim))
         return self._grid_context()
+
+    def _regret_context(self, j: int, n_contexts: int = REGRET_CONTEXTS,
+                        n_z: int = REGRET_Z, chunk: int = 16) -> np.ndarray:
+        """The candidate context where the policy looks worst: ``argmax_θ max_z UCB_o(z, θ) −
+        μ_o(π(θ), θ)``, UCB with ``2σ_o``, over ``n_contexts`` Sobol contexts and ``n_z`` Sobol
+        z (plus the policy's own z).
+
+        Value-aware where log-det and trace are not: a context where ``J`` barely depends on z
+        has no gap to close, however uncertain the solution model is there; an unexplored one
+        has a large ``σ_o`` and so a large optimistic gap. Written here (no library ranks
+        contexts by a policy's regret); a finite candidate set keeps it deterministic and
+        cheap (the posterior mean at ``n_contexts × (n_z + 1)`` points).
+        """
+        assert self.policy is not None  # after the Sobol contexts: at least one solution
+        thetas = self.contexts.from_unit(sobol(self.contexts.dim, n_contexts,
+                                               derive(self.spec.seed, "regret-contexts", j)))
+        zs = self.variables.from_unit(sobol(self.variables.dim, n_z,
+                                            derive(self.spec.seed, "regret-z", j)))
+        policy_z = self.policy.predict(thetas).mean  # (n_contexts, d_z), clipped to the box
+        gaps = np.empty(n_contexts)
+        for lo in range(0, n_contexts, chunk):
+            t = thetas[lo:lo + chunk]
+            m = len(t)
+            z_all = np.concatenate([np.tile(zs, (m, 1)), policy_z[lo:lo + m]])
+            t_all = np.concatenate([np.repeat(t, n_z, axis=0), t])
+            mean, var = self.surrogate.predict(z_all, t_all)
+            ucb = (mean[: m * n_z] + 2.0 * np.sqrt(np.maximum(var[: m * n_z], 0.0)))
+            gaps[lo:lo + m] = ucb.reshape(m, n_z).max(axis=1) - mean[m * n_z:]
+        return thetas[int(np.argmax(gaps))]
 
     def _grid_context(self) -> np.ndarray:
         """The point of a regular grid farthest from every context sampled so far (maximin)."""

@@ -137,7 +137,9 @@ class OuterSpec(_Model):
     initial: Annotated[int, Field(ge=1, le=MAX_OUTER_ITERATIONS)] = 5
     #: ``ipv``: the context whose solution most reduces GP_s's variance integrated over
     #: ``context_distribution`` (needs ``solution_model.outputs: independent`` when d_z > 1).
-    sampling: Literal["logdet", "trace", "ipv", "random", "grid"] = "logdet"
+    #: ``regret``: value-aware, the context where the surrogate's optimistic best
+    #: ``max_z μ_o + 2σ_o`` most exceeds ``μ_o`` at the current policy's z (see the driver)
+    sampling: Literal["logdet", "trace", "ipv", "regret", "random", "grid"] = "logdet"
     context_distribution: Literal["uniform"] = "uniform"
 
     @model_validator(mode="after")

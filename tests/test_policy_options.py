@@ -142,7 +142,7 @@ def test_driver_returns_best_evaluated_mean_and_runs_qlognei_and_cgp_ucb():
     for over in ({"inner": {"returns": "best_evaluated_mean"}},
                  {"inner": {"acquisition": "qlognei", "returns": "best_evaluated_mean"}},
                  {"inner": {"beta_schedule": "cgp_ucb"}},
-                 {"outer": {"sampling": "ipv"}}):
+                 {"outer": {"sampling": "ipv"}}, {"outer": {"sampling": "regret"}}):
         sp = spec(objective={"simulations": 1, "batch_size": 1}, **over)
         res = run_study(sp)
         kinds = {e.request.kind for e in res.evaluations}
@@ -541,3 +541,26 @@ def test_confirm_reevaluates_the_best_candidates_on_fresh_seeds():
     assert StudyDriver.restore(sp, told).policy.to_json() == driver.policy.to_json()
     assert StudyDriver.restore(sp, told, driver.checkpoint()).policy.to_json() == \
         driver.policy.to_json()
+
+
+# -- value-aware context sampling ------------------------------------------------------------
+def test_regret_sampling_goes_where_the_policy_loses_value():
+    """f = −(z − (1.5 − θ))² for θ < 1, flat for θ > 1, densely observed; the policy says
+    z = 0.5 everywhere. Its regret max_z f − f(0.5) = (1 − θ)² is largest at θ = 0 and 0 where
+    f is flat, however uncertain the solution model is there: regret sampling picks θ near 0."""
+    driver = StudyDriver(spec(outer={"sampling": "regret"}))
+    rng = np.random.default_rng(0)
+    for t in np.linspace(0, 2, 21):
+        for z in np.linspace(-1, 2, 11):
+            y = -(z - (1.5 - t)) ** 2 if t < 1 else 0.0
+            driver.surrogate.add(np.array([z]), np.array([t]), y + 1e-3 * rng.normal(), 0)
+    driver.surrogate.fit(seed=0)
+    for t in (0.0, 0.5, 0.6, 1.9):
+        driver.solution_model.add(np.array([t]), np.array([0.5]))
+    driver.solution_model.fit(seed=0)
+    driver._publish()
+    theta = driver._regret_context(3)
+    assert theta[0] < 0.2
+    # log-det, blind to the objective, goes where the solutions are sparsest: into the flat
+    # region, where no z is better than another (a solution already sits at θ = 0)
+    assert driver.solution_model.next_context("logdet", seed=0)[0] > 1.0

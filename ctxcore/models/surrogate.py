@@ -344,9 +344,10 @@ class Surrogate(HyperparameterBacked):
         z = np.atleast_2d(z)
         theta = np.broadcast_to(np.atleast_2d(theta), (len(z), self.contexts.dim))
         X = np.hstack([self.variables.to_unit(z), self.contexts.to_unit(theta)])
-        with torch.no_grad(), exact():
-            post = self.model.posterior(torch.tensor(X, dtype=DTYPE))
-        return post.mean.numpy()[:, 0], post.variance.numpy()[:, 0]
+        # one point per t-batch: marginal variances without the n x n joint covariance
+        with torch.no_grad(), exact():  # lazy: read mean and variance inside the block
+            post = self.model.posterior(torch.tensor(X, dtype=DTYPE).unsqueeze(-2))
+            return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
 
     # -- persistence -----------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
