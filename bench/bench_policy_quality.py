@@ -156,7 +156,7 @@ def cmd_run(suites: list[str], seeds: list[int], shard: str) -> None:
 
 def _iqr(x: np.ndarray) -> str:
     q1, q2, q3 = np.percentile(x, [25, 50, 75])
-    return f"{q2:.3g} [{q1:.3g}, {q3:.3g}]"
+    return f"{q2:.3g} [{q1:.3g}, {q3:.3g}] (mean {np.mean(x):.3g})"
 
 
 def _wilcoxon(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -209,9 +209,10 @@ def cmd_report() -> None:
         f"{SEEDS[0]}–{SEEDS[-1]} paired (same initial Sobol points per seed), the policy scored "
         f"on {N_TEST} test contexts drawn from seed {TEST_SEED}. *error*: mean distance of μ_s(θ) "
         "to the true z*(θ) in box widths; *nregret*: mean normalized regret "
-        "(f(ẑ) − f*) / (max_z f − f*), 0 at the optimum, 1 at the worst z of the box. Figures are "
-        "median [IQR] over seeds; *p*: two-sided paired Wilcoxon signed-rank test against the "
-        "paper's settings on the seeds both have; *wins*: seeds where the row is better.",
+        "(f(ẑ) − f*) / (max_z f − f*), 0 at the optimum, 1 at the worst z of the box. "
+        "Figures are median [IQR] (and mean) over seeds; *p*: two-sided paired Wilcoxon "
+        "signed-rank test against the paper's settings on the seeds both have; *wins*: seeds "
+        "where the row is better.",
         "",
         "Configurations (spec overrides of the paper's settings):",
         "",
