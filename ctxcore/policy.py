@@ -107,9 +107,7 @@ class Policy:
 
     def _k_star(self, u: np.ndarray) -> np.ndarray:
         f = self._features(u) * self._inv_ls
-        diff = f[:, None, :] - self._Xf[None, :, :]
-        d = np.sqrt(np.maximum(np.einsum("nij,nij->ni", diff, diff), 0.0))
-        return _kernel_values(self._kind, d)
+        return _kernel_values(self._kind, _scaled_distances(f, self._Xf))
 
     def _predict_independent(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean ``(n, Q)`` and covariance ``(n, Q, Q)`` (diagonal) of independent outputs."""

@@ -87,9 +87,9 @@ class ConstraintModel:
         (logs, so that points far from feasible still rank by how far)."""
         from scipy.stats import norm
 
-        with torch.no_grad(), exact():
-            post = self.surrogate.model.posterior(X)
-        mu, sd = post.mean.numpy()[:, 0], np.sqrt(post.variance.numpy()[:, 0])
+        with torch.no_grad(), exact():  # one point per t-batch: marginal variances
+            post = self.surrogate.model.posterior(X.unsqueeze(-2))
+            mu, sd = post.mean.numpy()[:, 0, 0], np.sqrt(post.variance.numpy()[:, 0, 0])
         z = (self.bound - mu) / np.maximum(sd, 1e-12)
         return norm.logcdf(z if self.op == "<=" else -z)
 
