@@ -107,3 +107,78 @@ def test_hdv_interval_keeps_speed_nonnegative():
     assert lo == pytest.approx(-0.5) and hi == 0.8
     a = hdv_action(-0.3, 0.1, -0.25, 0.3, 0.01, 0.01)  # wants to brake hard before the CAV
     assert 0.1 + DT * a >= -1e-12
+
+
+def _numpy_real_roots(coeffs):
+    """The reference: ``np.roots`` (companion-matrix eigenvalues), real ones kept."""
+    c = np.trim_zeros(np.asarray(coeffs, float) / np.max(np.abs(coeffs)), "f")
+    return sorted(z.real for z in np.roots(c) if abs(z.imag) <= 1e-7 * max(1.0, abs(z.real)))
+
+
+def test_closed_form_cubic_roots_match_numpy_on_random_cubics():
+    """10⁵ cubics: random ones, the HDV model's own (random states and weights) and degenerate
+    leading coefficients (exactly zero, 1e-13 and 1e-9 of the others), both outer ones zero
+    and a tiny constant term. Every real root
+    ``np.roots`` finds in [-5, 5] is found, and no root is found that ``np.roots`` does not
+    see (up to double roots that ``np.roots`` reports as a complex pair)."""
+    rng = np.random.default_rng(12)
+    n = 100_000
+    cubics = rng.normal(size=(n, 4))
+    m = n // 2
+    p2, p1 = rng.uniform(-2.0, 1.0, (2, m))
+    v2 = rng.uniform(0.0, 0.6, m)
+    w21, w22 = 10.0 ** rng.uniform(-2, 2, (2, m))
+    for i in range(m):
+        cubics[i] = stationary_cubic(p2[i], v2[i], p1[i], w21[i], w22[i], 1.0, 0.5, 1e-6, DT)
+    cubics[m:m + 5000, 0] = 0.0
+    cubics[m + 5000:m + 10000, 0] *= 1e-13
+    cubics[m + 10000:m + 15000, 0] *= 1e-9
+    cubics[m + 15000:m + 16000, 0] = cubics[m + 15000:m + 16000, 3] = 0.0
+    cubics[m + 16000:m + 17000, 3] *= 1e-11
+    missed = extra = 0
+    for c in cubics:
+        ref = [x for x in _numpy_real_roots(c) if abs(x) <= 5.0]
+        got = [x for x in _real_roots(c) if abs(x) <= 5.0]
+        scale = np.max(np.abs(c))
+        for x in ref:
+            if not any(abs(x - y) <= 1e-6 * max(1.0, abs(x)) for y in got):
+                missed += 1
+        for y in got:
+            # a root the reference misses must at least be a (double) root of the polynomial
+            if not any(abs(x - y) <= 1e-6 * max(1.0, abs(x)) for x in ref):
+                extra += 1
+                assert abs(np.polyval(c / scale, y)) <= 1e-9
+    assert missed == 0
+    assert extra <= 10, extra  # near-double roots only
+
+
+def test_closed_form_hdv_action_matches_numpy_roots_minimizer():
+    """The HDV's action with the closed-form roots against the same candidate search with
+    ``np.roots`` on 2·10⁴ random states (half of them near the conflict point)."""
+    rng = np.random.default_rng(5)
+    n = 20_000
+    worse = 0
+    for i in range(n):
+        if i % 2:
+            v1 = rng.uniform(0.05, 0.4)
+            p1 = -DT * v1 + rng.normal(0, 0.01)
+            v2 = rng.uniform(0.0, 0.5)
+            p2 = -DT * v2 - 0.5 * DT * DT * rng.uniform(-1.0, 0.8)
+        else:
+            p2, p1 = rng.uniform(-2.0, 1.0, 2)
+            v2, v1 = rng.uniform(0.0, 0.6), rng.uniform(0.0, 0.5)
+        w21, w22 = 10.0 ** rng.uniform(-2, 2, 2)
+        a = hdv_action(p2, v2, p1, v1, w21, w22)
+        lo, hi = admissible_interval(v2, -1.0, 0.8, DT)
+        p1n = p1 + DT * v1
+        cand = [lo, hi] + [x for x in _numpy_real_roots(
+            stationary_cubic(p2, v2, p1n, w21, w22, 1.0, 0.5, 1e-6, DT)) if lo < x < hi]
+        f = hdv_cost(np.array(cand), p2, v2, p1n, w21, w22, 1.0, 0.5, 1e-6, DT)
+        ref = cand[int(np.argmin(f))]
+        fa = hdv_cost(a, p2, v2, p1n, w21, w22, 1.0, 0.5, 1e-6, DT)
+        if abs(a - ref) > 1e-8:
+            # only a tie of two candidates may pick the other one
+            assert fa <= f.min() + 1e-12 * max(1.0, abs(f.min()))
+            worse += 1
+        assert fa <= f.min() + 1e-12 * max(1.0, abs(f.min()))
+    assert worse <= 5
