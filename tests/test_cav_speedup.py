@@ -86,6 +86,6 @@ def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
     from ctxcore.objectives.cav.mpc import _nlp
     nlp = _nlp(3, 0.2, 0.5, 1e-6, 0.2, slack=False)
     with pytest.warns(RuntimeWarning, match="uncompiled"):
-        solver, kind = fastmod.fast_solver(nlp)
+        solver, kind = fastmod.fast_solver(nlp, 3, 0.2)
     assert kind == "sqp"
     assert not list(tmp_path.rglob("*.so"))

@@ -1,15 +1,19 @@
-"""The fast warm-start path of the MPC: an SQP solver compiled to C, verified by a KKT check.
+"""The fast warm-start path of the MPC: SQP solvers called as one checked step, the first
+compiled to C.
 
 IPOPT costs ~1 ms per call before its first iteration (it rebuilds its algorithm objects and the
 MUMPS instance on every solve), more than the whole step budget of a paper-scale study. Warm
 steps therefore first try CasADi's ``sqpmethod`` (exact Hessian, ``daqp`` QPs) from the shifted
-previous primal–dual solution; it typically converges in 1–2 iterations. Its answer is accepted
-only if it passes :func:`kkt_residual` — stationarity of the Lagrangian, sign and complementarity
-of the multipliers (scaled like IPOPT's ``tol``) — and the MPC's own feasibility check; anything
-else (a failed or indefinite QP, typically next to the conflict point) goes to the IPOPT path
-unchanged. So every accepted input is a KKT point of eq. (14) within ``KKT_TOL``, the same
-local solution the IPOPT warm start converges to, which the 100-run equality check of
-``bench/bench_cav.py`` verifies on the metrics.
+previous primal–dual solution; it typically converges in 1–2 iterations. About 16 % of warm
+steps fail there because the Hessian of the Lagrangian is indefinite (``daqp`` needs a convex
+QP); those try the same SQP with ``ipqp`` QPs (:func:`nonconvex_step`). Each try is one call of
+:func:`checked_step`, which shifts the warm start, solves, and computes the answer's KKT error —
+stationarity of the Lagrangian, sign and complementarity of the multipliers, scaled like IPOPT's
+``tol`` (:func:`kkt_residual` is the same formula in numpy) — its largest constraint violation
+and the predicted trajectories, so Python converts one vector in and one out per step. An answer
+is accepted only at a KKT point within ``KKT_TOL`` that is feasible; anything else goes to the
+IPOPT path unchanged. So every accepted input is a KKT point of eq. (14) within ``KKT_TOL``;
+``bench/bench_cav.py`` compares the metrics of 200 seeded runs with the code before.
 
 **Compilation.** The SQP solver (with ``daqp``) is generated as C by CasADi, compiled with
 ``gcc -O2`` against CasADi's static ``daqp`` library into a shared object cached per user
@@ -58,11 +62,18 @@ def cache_dir() -> Path:
     return root / "cav"
 
 
-def build_sqp(nlp: dict[str, Any], name: str = "cav_mpc_fast") -> Any:
-    """The uncompiled CasADi ``sqpmethod`` (``daqp``) for the NLP dict ``nlp``."""
-    opts: dict[str, Any] = {"qpsol": "daqp", "print_header": False, "print_iteration": False,
+QPSOL_OPTS: dict[str, dict[str, Any]] = {
+    "daqp": {},
+    "ipqp": {"print_iter": False, "print_header": False, "print_info": False},
+}
+
+
+def build_sqp(nlp: dict[str, Any], name: str = "cav_mpc_fast", qpsol: str = "daqp") -> Any:
+    """The uncompiled CasADi ``sqpmethod`` (QPs by ``qpsol``) for the NLP dict ``nlp``."""
+    opts: dict[str, Any] = {"qpsol": qpsol, "print_header": False, "print_iteration": False,
                             "print_status": False, "print_time": False, "error_on_fail": False,
-                            "qpsol_options": {"error_on_fail": False}}
+                            "show_eval_warnings": False,
+                            "qpsol_options": {"error_on_fail": False, **QPSOL_OPTS[qpsol]}}
     opts.update(SQP_OPTS)
     return ca.nlpsol(name, "sqpmethod", nlp, opts)
 
@@ -94,17 +105,92 @@ def compile_solver(solver: Any, directory: Path | None = None) -> Any:
     return ca.external(solver.name(), str(so))
 
 
-def fast_solver(nlp: dict[str, Any]) -> tuple[Any, str]:
-    """``(solver, kind)``: the compiled SQP (``"compiled"``), else the plain one (``"sqp"``)."""
-    sqp = build_sqp(nlp)
+def step_size(nx: int, ng: int, horizon: int) -> int:
+    """Length of :func:`checked_step`'s ``prev`` input and ``out`` output."""
+    return 2 * nx + ng + 2 + 4 * (horizon + 1)
+
+
+def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name: str) -> Any:
+    """One warm MPC step as a single function, so that Python calls it once per step.
+
+    ``(prev, p, bounds) -> out``: ``prev`` is the previous step's ``out`` (only its leading
+    ``[x; lam_x; lam_g]`` is read, each a pair of ``horizon`` blocks); it is shifted one step
+    (the last entry repeated) and warm-starts ``solver`` on the NLP ``nlp`` with parameters
+    ``p`` and ``bounds = [lbx; ubx; lbg; ubg]``;
+    ``out = [x; lam_x; lam_g; kkt; viol; p1; v1; p2; v2]`` adds the solution's scaled KKT error
+    (:func:`kkt_residual`, same formula), its largest bound or constraint violation and the
+    predicted trajectories ``(horizon + 1,)`` of both cars (initial state first, sampling
+    time ``dt``).
+    """
+    h = horizon
+    nx, ng = nlp["x"].shape[0], nlp["g"].shape[0]
+    prev = ca.MX.sym("prev", step_size(nx, ng, h))  # a previous ``out``: fed back unconverted
+    par = ca.MX.sym("p", nlp["p"].shape[0])
+    bounds = ca.MX.sym("bounds", 2 * nx + 2 * ng)
+
+    def shift(v: Any) -> Any:
+        return ca.vertcat(*[ca.vertcat(v[b * h + 1:(b + 1) * h], v[(b + 1) * h - 1])
+                            for b in range(v.shape[0] // h)])
+
+    lbx, ubx = bounds[:nx], bounds[nx:2 * nx]
+    lbg, ubg = bounds[2 * nx:2 * nx + ng], bounds[2 * nx + ng:]
+    sol = solver(x0=shift(prev[:nx]), p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
+                 lam_x0=shift(prev[nx:2 * nx]), lam_g0=shift(prev[2 * nx:2 * nx + ng]))
+    x, lam_x, lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
+    grad, g = kkt_function(nlp)(x, par, lam_g)
+    grad = grad + lam_x
+    scale = ca.fmax(1.0, ca.mmax(ca.fabs(lam_x)) + ca.mmax(ca.fabs(lam_g)))
+    res = ca.mmax(ca.fabs(grad)) / scale
+    for val, lam, lo, hi in ((x, lam_x, lbx, ubx), (g, lam_g, lbg, ubg)):
+        up = ca.if_else(lam > 0, lam * ca.fmin(hi - val, 1e3), 0.0)
+        dn = ca.if_else(lam < 0, -lam * ca.fmin(val - lo, 1e3), 0.0)
+        res = ca.fmax(res, ca.fmax(ca.mmax(ca.fabs(up)), ca.mmax(ca.fabs(dn))))
+    viol = ca.fmax(0.0, ca.mmax(ca.vertcat(lbx - x, x - ubx, lbg - g, g - ubg)))
+    # predicted trajectories, eq. (6) (the same condensed form as CavMPC._predict)
+    traj = []
+    for car in range(2):
+        pk, vk = par[2 * car], par[2 * car + 1]
+        ps, vs = [pk], [vk]
+        for k in range(h):
+            a = x[car * h + k]
+            pk, vk = pk + dt * vk + 0.5 * dt * dt * a, vk + dt * a
+            ps.append(pk)
+            vs.append(vk)
+        traj += [ca.vertcat(*ps), ca.vertcat(*vs)]
+    out = ca.vertcat(x, lam_x, lam_g, res, viol, *traj)
+    return ca.Function(name, [prev, par, bounds], [out])
+
+
+def fast_solver(nlp: dict[str, Any], horizon: int, dt: float) -> tuple[Any, str]:
+    """``(step, kind)``: the :func:`checked_step` of the ``daqp`` SQP, compiled
+    (``"compiled"``), else uncompiled (``"sqp"``)."""
+    step = checked_step(build_sqp(nlp), nlp, horizon, dt, "cav_mpc_fast_step")
     if os.environ.get("CTX_CAV_COMPILE", "1") == "0":
-        return sqp, "sqp"
+        return step, "sqp"
     try:
-        return compile_solver(sqp), "compiled"
+        return compile_solver(step), "compiled"
     except Exception as exc:  # noqa: BLE001 - any build problem means the uncompiled solver
         _warn_once(f"ctx.cav: compiling the MPC's SQP solver failed ({exc}); using the "
                    "uncompiled CasADi sqpmethod")
-        return sqp, "sqp"
+        return step, "sqp"
+
+
+def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
+    """The :func:`checked_step` of ``sqpmethod`` with ``ipqp`` QPs: the second try when the
+    compiled SQP fails.
+
+    Near the conflict point and for small weights the Hessian of the Lagrangian is indefinite
+    (the log barrier of eq. 11 curves down across the line of equal distance; 97 % of the
+    compiled SQP's failures), and ``daqp`` only solves strictly convex QPs, so that SQP stops
+    at its first QP. CasADi's interior-point ``ipqp`` still returns the KKT point of such a QP
+    (its linear solver is an LDLᵀ without inertia requirements), so the SQP converges to the
+    same local solution where the reduced Hessian is positive definite. Measured on the failed
+    steps of 40 runs: 142 of 150 accepted by the KKT check (qpOASES: as many, but its hot start
+    carries state from one call to the next, which breaks determinism per seed; IPOPT warm:
+    ~2 ms). ``ipqp`` cannot be generated as C, so this one runs uncompiled (~0.8 ms).
+    """
+    return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp"), nlp, horizon, dt,
+                        "cav_mpc_nonconvex_step")
 
 
 def kkt_function(nlp: dict[str, Any]) -> Any:

@@ -22,10 +22,12 @@ default. Measured alternatives, rejected: a sparse formulation keeping the state
 iterations), a limited-memory Hessian (10x slower, with fallbacks), and ``sqpmethod`` with
 ``qrqp`` (seconds per solve on this non-convex problem).
 
-**Fast path.** Warm steps first try the compiled SQP solver of ``fast.py`` (same NLP, accepted
-only at a KKT point within ``KKT_TOL`` that passes the feasibility check below); otherwise the
-IPOPT path above runs unchanged. Cold starts always use IPOPT. ``CavMPC(fast=False)`` or
-``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
+**Fast path.** Warm steps first try the compiled SQP solver of ``fast.py`` (``daqp`` QPs), then,
+if that fails (an indefinite Hessian next to the conflict point), the uncompiled SQP with
+``ipqp`` QPs — each one call of a checked-step function that also computes the KKT error and the
+feasibility of its answer, accepted only at a KKT point within ``KKT_TOL`` with violations
+``≤ FEAS_TOL``; otherwise the IPOPT path above runs unchanged. Cold starts always use IPOPT.
+``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
 
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
@@ -48,7 +50,8 @@ from ctxcore.objectives.cav.fast import (
     fast_enabled,
     fast_solver,
     kkt_function,
-    kkt_residual,
+    nonconvex_step,
+    step_size,
 )
 
 SLACK_PENALTY = 1e4
@@ -128,7 +131,8 @@ def get_solvers(horizon: int, dt: float, v_ref: float, eps: float, r: float) -> 
         }
         if fast_enabled():
             nlp = _nlp(horizon, dt, v_ref, eps, r, slack=False)
-            entry["fast"], entry["fast_kind"] = fast_solver(nlp)
+            entry["fast"], entry["fast_kind"] = fast_solver(nlp, horizon, dt)
+            entry["nonconvex"] = nonconvex_step(nlp, horizon, dt)
             entry["kkt"] = kkt_function(nlp)
         _SOLVERS[key] = entry
     return entry
@@ -171,9 +175,11 @@ class CavMPC:
     w12: float = 1.0
     fast: bool | None = None  # SQP warm steps (``fast.py``); None: on unless CTX_CAV_FAST=0
     fast_steps: int = field(default=0, repr=False)  # steps solved by the SQP path
+    nonconvex_steps: int = field(default=0, repr=False)  # of which by the ipqp SQP
     _x: np.ndarray | None = field(default=None, repr=False)
     _lam_x: np.ndarray | None = field(default=None, repr=False)
     _lam_g: np.ndarray | None = field(default=None, repr=False)
+    _prev: Any = field(default=None, repr=False)  # the last fast step's output DM, if any
 
     def __post_init__(self) -> None:
         if self.fast is None:
@@ -184,7 +190,8 @@ class CavMPC:
         self._ubx = np.full(2 * h, self.u_max)
         self._lbg = np.concatenate([np.full(h, self.v_min), np.full(h, -np.inf)])
         self._ubg = np.concatenate([np.full(h, self.v_max), np.zeros(h)])
-        self._bounds_dm = [ca.DM(b) for b in (self._lbx, self._ubx, self._lbg, self._ubg)]
+        self._bounds_dm = ca.DM(np.concatenate([self._lbx, self._ubx, self._lbg, self._ubg]))
+        self._out_size = step_size(2 * h, 2 * h, h)
         # condensed dynamics (dynamics.rollout): p_k = p0 + k dt v0 + C a, v_k = v0 + dt L a
         k = np.arange(1, h + 1)[:, None]
         j = np.arange(h)[None, :]
@@ -194,7 +201,7 @@ class CavMPC:
 
     def reset(self) -> None:
         """Forget the warm start (a new run, or a different HDV to consider)."""
-        self._x = self._lam_x = self._lam_g = None
+        self._x = self._lam_x = self._lam_g = self._prev = None
 
     @staticmethod
     def _shift(arr: np.ndarray, blocks: int, h: int) -> np.ndarray:
@@ -241,10 +248,23 @@ class CavMPC:
         par = np.concatenate([state, np.asarray(w1, float), np.asarray(w2, float), [self.w12]])
         t0 = time.perf_counter()
         warm = self._x is not None
+        if warm and self.fast and "fast" in self._solvers:
+            par_dm = ca.DM(par)
+            for key in ("fast", "nonconvex"):
+                out = self._try_fast(key, par_dm)
+                if out is not None:
+                    self.fast_steps += 1
+                    self.nonconvex_steps += key == "nonconvex"
+                    n = 2 * h  # out = [x; lam_x; lam_g; kkt; viol; p1; v1; p2; v2]
+                    self._x, self._lam_x, self._lam_g = out[:n], out[n:2 * n], out[2 * n:3 * n]
+                    p1, v1, p2, v2 = (out[3 * n + 2 + i * (h + 1):3 * n + 2 + (i + 1) * (h + 1)]
+                                      for i in range(4))
+                    return MPCSolution(out[:h].copy(), out[h:n].copy(), p1, v1, p2, v2, key,
+                                       "hard", (time.perf_counter() - t0) * 1e3, 0)
         if warm:
-            x0 = self._shift(self._x, 2, h)
-            args = {"x0": x0, "p": par, "lbx": self._lbx, "ubx": self._ubx, "lbg": self._lbg,
-                    "ubg": self._ubg, "lam_x0": self._shift(self._lam_x, 2, h),
+            args = {"x0": self._shift(self._x, 2, h), "p": par, "lbx": self._lbx,
+                    "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg,
+                    "lam_x0": self._shift(self._lam_x, 2, h),
                     "lam_g0": self._shift(self._lam_g, 2, h)}
             solver = self._solvers["warm"]
         else:
@@ -252,17 +272,8 @@ class CavMPC:
                     "lbg": self._lbg, "ubg": self._ubg}
             solver = self._solvers["cold"]
         mode = "hard"
-        ok = False
-        iters = 0
-        if warm and self.fast and "fast" in self._solvers:
-            ok, x, lam_x, lam_g = self._try_fast(args, state)
-            if ok:
-                status = "fast"
-                self.fast_steps += 1
-        if not ok:
-            status, x, lam_x, lam_g, iters = self._call(solver, args)
-            ok = x is not None and status in _OK \
-                and self.violation(x, state) <= FEAS_TOL
+        status, x, lam_x, lam_g, iters = self._call(solver, args)
+        ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
         if not ok and warm:  # a poor warm start: retry cold before softening the problem
             args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
                     "lbg": self._lbg, "ubg": self._ubg}
@@ -271,7 +282,7 @@ class CavMPC:
             ok = x is not None and status in _OK \
                 and self.violation(x, state) <= FEAS_TOL
         if ok:
-            self._x, self._lam_x, self._lam_g = x, lam_x, lam_g
+            self._x, self._lam_x, self._lam_g, self._prev = x, lam_x, lam_g, None
         else:
             mode = "slack"
             x0 = np.zeros(2 * h + 1)
@@ -292,27 +303,28 @@ class CavMPC:
         return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
                            iters)
 
-    def _try_fast(self, args: dict[str, Any], state: np.ndarray
-                  ) -> tuple[bool, Any, Any, Any]:
-        """The SQP warm solve of ``fast.py``, accepted only if feasible and KKT to tolerance."""
-        lbx, ubx, lbg, ubg = self._bounds_dm
+    def _try_fast(self, key: str, par_dm: Any) -> np.ndarray | None:
+        """A checked SQP warm step of ``fast.py`` (``key``: the compiled ``fast`` one or the
+        ``nonconvex`` one): its output if finite, feasible and KKT to tolerance, else None."""
+        prev = self._prev
+        if prev is None:  # the last step was IPOPT's: its solution in checked_step's layout
+            assert self._x is not None and self._lam_x is not None and self._lam_g is not None
+            buf = np.zeros(self._out_size)
+            n = self._x.size
+            buf[:n], buf[n:2 * n], buf[2 * n:2 * n + self._lam_g.size] = (
+                self._x, self._lam_x, self._lam_g)
+            prev = ca.DM(buf)
         try:  # positional DMs: a dict of numpy arrays costs more than the solve itself
-            out = self._solvers["fast"].call([
-                ca.DM(args["x0"]), ca.DM(args["p"]), lbx, ubx, lbg, ubg,
-                ca.DM(args["lam_x0"]), ca.DM(args["lam_g0"])])
-            x = out[0].full().ravel()
-            lam_x = out[3].full().ravel()
-            lam_g = out[4].full().ravel()
+            out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
         except Exception:  # noqa: BLE001 - the IPOPT path takes over
-            return False, None, None, None
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(lam_x))
-                and np.all(np.isfinite(lam_g))):
-            return False, None, None, None
-        if self.violation(x, state) > FEAS_TOL:
-            return False, None, None, None
-        res = kkt_residual(self._solvers["kkt"], x, args["p"], lam_x, lam_g, self._lbx,
-                           self._ubx, self._lbg, self._ubg)
-        return res <= KKT_TOL, x, lam_x, lam_g
+            return None
+        out = out_dm.full().ravel()
+        n = 6 * self.horizon
+        # NaN fails both comparisons, so a non-finite KKT error or violation is rejected too
+        if not (out[n] <= KKT_TOL and out[n + 1] <= FEAS_TOL and np.isfinite(out).all()):
+            return None
+        self._prev = out_dm
+        return out
 
     def _default(self, state: np.ndarray) -> np.ndarray:
         """Safe default inputs: the CAV brakes at ``u_min`` (speed kept ≥ v_min), HDV coasts."""
