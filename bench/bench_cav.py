@@ -1,19 +1,31 @@
-"""Benchmark of the CAV–HDV intersection objective (paper §IV): MPC, full runs, IRL.
+"""Benchmark of the CAV–HDV intersection objective (paper §IV): this tree against a baseline.
 
-Figures, for the plain IPOPT controller and the fast path (compiled SQP warm steps, ``fast.py``)
-on the same seeded runs (z and θ uniform in [-2, 2]² as a study would ask them): MPC solve per
-step (median, p99 ms), one full run (median s), runs per second on one core, the share of steps
-the fast path solved, and the moving-horizon IRL estimate per step. The two variants alternate
-run by run so machine load hits both alike. The equality check runs ``N_EQUAL`` seeded runs with
-both and compares the metrics (travel_time and accel_integral within 1e-3 relative, ``safe``
-identical, g_coll within 1e-4). A spawned subprocess checks the compiled solver loads there.
+``python -m bench.bench_cav [--baseline REV] [--runs N]``: the baseline revision's ``ctxcore``
+(default ``0f4ef13``, the code before issue #12) is extracted with ``git archive`` into a
+temporary directory and driven by ``bench/cav_worker.py`` in one process, this tree's by the
+same worker in another; both get the same seeded cases (z and θ uniform in [-2, 2]² as a study
+would ask them, seeds 0..N-1) one at a time, alternating which goes first, so machine load hits
+both alike. Figures per side: one run (median, p90 s), runs per second on one core, MPC solve
+per step (median, p99 ms), warm steps that went to IPOPT, slack fallbacks, the HDV action and
+the IRL estimate per step (the estimator replayed on the first 20 runs' HDV trajectories).
+
+Equivalence, on all N runs: how many runs give every metric within 1e-6 relative of the
+baseline, and — where a different local optimum of the MPC was taken — whether the safety and
+travel-time statistics agree: each side's mean inside the other's 95 % interval, the safe rates'
+Wilson intervals overlapping, and the paired travel-time difference's 95 % interval.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import argparse
+import json
+import math
 import os
-import time
+import subprocess
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,112 +34,171 @@ try:
     from bench.common import stats, write_result
 except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
     from common import stats, write_result  # type: ignore[no-redef]
-from ctxcore.objectives.cav import CavParams, HdvObservation, IrlEstimator, run_metrics, simulate
-from ctxcore.objectives.cav.mpc import get_solvers
 
-N_RUNS = 60
-N_EQUAL = 100
-VARIANTS = {"plain": "0", "fast": "1"}
-
-
-def _spawned_kind() -> str:
-    params = CavParams()
-    entry = get_solvers(params.horizon, params.dt, params.v_ref, params.eps, params.r)
-    simulate(params, np.zeros(2), np.zeros(2), 0)
-    return str(entry.get("fast_kind"))
+ROOT = Path(__file__).resolve().parent.parent
+WORKER = Path(__file__).resolve().parent / "cav_worker.py"
+BASELINE = "0f4ef13"
+KEYS = ("value", "travel_time", "accel_integral", "mean_abs_accel", "min_distance", "g_coll")
 
 
-def _run(params: CavParams, variant: str, z: np.ndarray, theta: np.ndarray, seed: int) -> Any:
-    os.environ["CTX_CAV_FAST"] = VARIANTS[variant]
-    t0 = time.perf_counter()
-    traj = simulate(params, z, theta, seed)
-    return traj, time.perf_counter() - t0
+class Worker:
+    """A ``cav_worker.py`` process with ``pythonpath`` first on its path."""
+
+    def __init__(self, pythonpath: Path) -> None:
+        env = {**os.environ, "PYTHONPATH": str(pythonpath), "CTX_CAV_FAST": "1"}
+        self.proc = subprocess.Popen([sys.executable, str(WORKER)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, env=env, text=True, cwd=ROOT)
+        self.ready = json.loads(self._readline())
+        assert self.ready["ready"]
+
+    def _readline(self) -> str:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            raise SystemExit("cav_worker.py died")
+        return line
+
+    def ask(self, case: dict[str, Any]) -> dict[str, Any]:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps(case) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self._readline())
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(30)
+
+
+def extract(rev: str, into: Path) -> None:
+    """``ctxcore`` of revision ``rev`` under ``into``."""
+    tar = into / "src.tar"
+    subprocess.run(["git", "archive", "-o", str(tar), rev, "ctxcore"], cwd=ROOT, check=True)
+    with tarfile.open(tar) as t:
+        t.extractall(into, filter="data")
+
+
+def wilson(k: int, n: int, zq: float = 1.96) -> tuple[float, float]:
+    p = k / n
+    den = 1 + zq * zq / n
+    mid = (p + zq * zq / (2 * n)) / den
+    half = zq * math.sqrt(p * (1 - p) / n + zq * zq / (4 * n * n)) / den
+    return mid - half, mid + half
+
+
+def mean_ci(x: np.ndarray) -> tuple[float, float, float]:
+    m = float(x.mean())
+    half = 1.96 * float(x.std(ddof=1)) / math.sqrt(x.size)
+    return m, m - half, m + half
+
+
+def side_figures(res: list[dict[str, Any]], irl_s: list[float]) -> dict[str, Any]:
+    run_s = [r["run_s"] for r in res]
+    mpc = stats(np.concatenate([r["mpc_ms"] for r in res]) / 1e3, "ms")
+    runs = stats(run_s, "s")
+    hdv = stats(np.concatenate([r["hdv_s"] for r in res]), "ms")
+    irl = stats(irl_s, "ms")
+    warm = sum(r["warm_steps"] for r in res)
+    warm_ipopt = sum(r["warm_ipopt_steps"] for r in res)
+    steps = sum(r["steps"] for r in res)
+    return {
+        "run_median_s": runs["median_s"], "run_p90_s": runs["p90_s"],
+        "runs_per_second_per_core": float(1.0 / np.mean(run_s)),
+        "mpc_solve_median_ms": mpc["median_ms"], "mpc_solve_p99_ms": mpc["p99_ms"],
+        "mpc_steps": steps, "steps_per_run_mean": steps / len(res),
+        "warm_steps": warm, "warm_steps_to_ipopt": warm_ipopt,
+        "warm_steps_to_ipopt_share": warm_ipopt / max(warm, 1),
+        "cold_steps_ipopt": sum(r["cold_steps"] for r in res),
+        "fallback_steps": int(sum(r["metrics"]["fallbacks"] for r in res)),
+        "hdv_action_median_ms": hdv["median_ms"], "hdv_action_p99_ms": hdv["p99_ms"],
+        "irl_step_median_ms": irl["median_ms"], "irl_step_p99_ms": irl["p99_ms"],
+    }
+
+
+def equivalence(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> dict[str, Any]:
+    mo = [r["metrics"] for r in old]
+    mn = [r["metrics"] for r in new]
+    n = len(mo)
+    rel = np.array([[abs(b[k] - a[k]) / max(abs(a[k]), 1e-12) for k in KEYS]
+                    for a, b in zip(mo, mn, strict=True)])
+    same = rel.max(axis=1) <= 1e-6
+    out: dict[str, Any] = {
+        "runs": n,
+        "runs_within_1e-6_relative": int(same.sum()),
+        "differing_seeds": [i for i in range(n) if not same[i]],
+        "worst_relative": {k: float(rel[:, i].max()) for i, k in enumerate(KEYS)},
+        "median_relative_of_differing": (
+            {k: float(np.median(rel[~same, i])) for i, k in enumerate(KEYS)}
+            if (~same).any() else {}),
+    }
+    for side, m in (("baseline", mo), ("new", mn)):
+        safe = int(sum(r["safe"] for r in m))
+        tt = np.array([r["travel_time"] for r in m])
+        acc = np.array([r["accel_integral"] for r in m])
+        out[side] = {"safe": safe, "safe_wilson_95": wilson(safe, n),
+                     "travel_time_mean_ci95": mean_ci(tt),
+                     "accel_integral_mean_ci95": mean_ci(acc),
+                     "min_distance_min": float(min(r["min_distance"] for r in m))}
+    b, w = out["baseline"], out["new"]
+    diff = np.array([b2["travel_time"] - a2["travel_time"] for a2, b2 in zip(mo, mn, strict=True)])
+    out["paired_travel_time_diff_ci95"] = mean_ci(diff)
+    out["criteria"] = {
+        "travel_time_means_inside_each_others_ci95": bool(
+            b["travel_time_mean_ci95"][1] <= w["travel_time_mean_ci95"][0]
+            <= b["travel_time_mean_ci95"][2]
+            and w["travel_time_mean_ci95"][1] <= b["travel_time_mean_ci95"][0]
+            <= w["travel_time_mean_ci95"][2]),
+        "safe_rate_intervals_overlap": bool(
+            b["safe_wilson_95"][0] <= w["safe_wilson_95"][1]
+            and w["safe_wilson_95"][0] <= b["safe_wilson_95"][1]),
+        "paired_travel_time_diff_ci95_contains_0": bool(
+            out["paired_travel_time_diff_ci95"][1] <= 0.0
+            <= out["paired_travel_time_diff_ci95"][2]),
+    }
+    return out
 
 
 def main() -> None:
-    params = CavParams()
-    os.environ["CTX_CAV_FAST"] = "1"
-    t0 = time.perf_counter()
-    entry = get_solvers(params.horizon, params.dt, params.v_ref, params.eps, params.r)
-    build_s = time.perf_counter() - t0
-    for v in VARIANTS:
-        _run(params, v, np.zeros(2), np.zeros(2), 0)  # warm-up
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--baseline", default=BASELINE, help="git revision to compare against")
+    ap.add_argument("--runs", type=int, default=200)
+    args = ap.parse_args()
     rng = np.random.default_rng(0)
-    cases = [(rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2), s) for s in range(N_EQUAL)]
-    run_s: dict[str, list[float]] = {v: [] for v in VARIANTS}
-    mpc_ms: dict[str, list[float]] = {v: [] for v in VARIANTS}
-    steps = {v: 0 for v in VARIANTS}
-    fallbacks = {v: 0 for v in VARIANTS}
-    metrics: dict[str, list[dict[str, float]]] = {v: [] for v in VARIANTS}
-    trajs = []
-    for i, (z, theta, s) in enumerate(cases):
-        order = list(VARIANTS) if i % 2 == 0 else list(VARIANTS)[::-1]
-        for v in order:
-            traj, dt = _run(params, v, z, theta, s)
-            metrics[v].append(run_metrics(traj, params))
-            if i < N_RUNS:
-                run_s[v].append(dt)
-                mpc_ms[v].extend(traj.mpc_ms.tolist())
-                steps[v] += traj.a.shape[1]
-                fallbacks[v] += traj.fallbacks
-                if v == "plain":
-                    trajs.append(traj)
-    os.environ["CTX_CAV_FAST"] = "1"
-    mismatches = []
-    worst = {"travel_time": 0.0, "accel_integral": 0.0, "g_coll": 0.0}
-    for (_, _, s), mf, mp_ in zip(cases, metrics["fast"], metrics["plain"], strict=True):
-        e = {k: abs(mf[k] - mp_[k]) / (1.0 if k == "g_coll" else max(abs(mp_[k]), 1e-12))
-             for k in worst}
-        for k in worst:
-            worst[k] = max(worst[k], e[k])
-        if (e["travel_time"] > 1e-3 or e["accel_integral"] > 1e-3 or e["g_coll"] > 1e-4
-                or mf["safe"] != mp_["safe"]):
-            mismatches.append(s)
-    irl_s: list[float] = []
-    for traj in trajs[:20]:
-        est = IrlEstimator()
-        for k in range(traj.a.shape[1]):
-            obs = HdvObservation(traj.p[0, k], traj.v[0, k], traj.p[1, k], traj.v[1, k],
-                                 traj.a[1, k])
-            t0 = time.perf_counter()
-            est.make_step(obs)
-            irl_s.append(time.perf_counter() - t0)
-    with mp.get_context("spawn").Pool(1) as pool:
-        spawned = pool.apply(_spawned_kind)
-    figures: dict[str, Any] = {}
-    for v in VARIANTS:
-        mpc = stats(np.asarray(mpc_ms[v]) / 1e3, "ms")
-        runs = stats(run_s[v], "s")
-        figures[v] = {
-            "mpc_solve_median_ms": mpc["median_ms"],
-            "mpc_solve_p99_ms": mpc["p99_ms"],
-            "run_median_s": runs["median_s"],
-            "run_p90_s": runs["p90_s"],
-            "runs_per_second_per_core": float(1.0 / np.mean(run_s[v])),
-            "steps_per_run_mean": steps[v] / N_RUNS,
-            "fallback_steps": fallbacks[v],
-            "mpc_steps": mpc["n"],
-        }
-    irl = stats(irl_s, "ms")
-    figures.update({
-        "speedup_run_median": figures["plain"]["run_median_s"] / figures["fast"]["run_median_s"],
-        "speedup_runs_per_second": (figures["fast"]["runs_per_second_per_core"]
-                                    / figures["plain"]["runs_per_second_per_core"]),
-        "fast_kind": entry.get("fast_kind"),
-        "fast_kind_in_spawned_process": spawned,
-        "solver_build_s": build_s,
-        "equality_runs": N_EQUAL,
-        "equality_mismatches": len(mismatches),
-        "equality_mismatch_seeds": mismatches,
-        "equality_worst_rel_travel_time": worst["travel_time"],
-        "equality_worst_rel_accel_integral": worst["accel_integral"],
-        "equality_worst_abs_g_coll": worst["g_coll"],
-        "irl_step_median_ms": irl["median_ms"],
-        "irl_step_p99_ms": irl["p99_ms"],
-        "runs": N_RUNS,
-        "load_average_1min": os.getloadavg()[0],
-    })
-    write_result("cav", figures, "python -m bench.bench_cav")
+    cases = [{"z": rng.uniform(-2, 2, 2).tolist(), "theta": rng.uniform(-2, 2, 2).tolist(),
+              "seed": s} for s in range(args.runs)]
+    with tempfile.TemporaryDirectory(prefix="ctx-bench-cav-") as tmp:
+        extract(args.baseline, Path(tmp))
+        sides = {"baseline": Worker(Path(tmp)), "new": Worker(ROOT)}
+        res: dict[str, list[dict[str, Any]]] = {s: [] for s in sides}
+        loads = []
+        for i, case in enumerate(cases):
+            order = list(sides) if i % 2 == 0 else list(sides)[::-1]
+            for s in order:
+                res[s].append(sides[s].ask(case))
+            if i % 50 == 0:
+                loads.append(os.getloadavg()[0])
+                print(f"{i}/{len(cases)} load {loads[-1]:.2f}", file=sys.stderr, flush=True)
+        irl: dict[str, list[float]] = {s: [] for s in sides}
+        for i in range(min(20, len(cases))):
+            for s in (list(sides) if i % 2 == 0 else list(sides)[::-1]):
+                irl[s] += sides[s].ask({"irl": res["baseline"][i]["hdv"]})["irl_s"]
+        for w in sides.values():
+            w.close()
+    figures: dict[str, Any] = {s: side_figures(res[s], irl[s]) for s in sides}
+    b, w = figures["baseline"], figures["new"]
+    figures["ratios_baseline_over_new"] = {
+        k: b[k] / w[k] for k in ("run_median_s", "mpc_solve_median_ms", "mpc_solve_p99_ms",
+                                 "hdv_action_median_ms", "irl_step_median_ms")}
+    figures["ratios_baseline_over_new"]["runs_per_second"] = (
+        w["runs_per_second_per_core"] / b["runs_per_second_per_core"])
+    figures["equivalence"] = equivalence(res["baseline"], res["new"])
+    figures["solver_kinds"] = {s: {k: v for k, v in w.ready.items() if k != "ready"}
+                               for s, w in sides.items()}
+    figures["baseline_revision"] = args.baseline
+    figures["load_average_1min_during"] = loads
+    figures["load_average_1min"] = os.getloadavg()[0]
+    write_result("cav", figures, f"python -m bench.bench_cav --baseline {args.baseline} "
+                 f"--runs {args.runs}")
 
 
 if __name__ == "__main__":
