@@ -82,3 +82,68 @@ def test_box_lsq_matches_brute_force():
         ww = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
         best = np.min(np.sum((ww @ x.T - y) ** 2, axis=1))
         assert np.sum((x @ w - y) ** 2) <= best + 1e-9
+
+
+def _reference_estimate(obs, lo=-2.0, hi=2.0, max_cond=1e3, tol=1e-7):
+    """θ̂ of the module docstring computed independently: numpy rows, an SVD for the
+    condition number and scipy's bounded least squares for every fit."""
+    from scipy.optimize import lsq_linear
+
+    from ctxcore.objectives.cav.hdv import admissible_interval
+    dt, c = 0.2, 0.02
+    x, y, kind = [], [], []
+    for o in obs:
+        pn = o.p2 + dt * o.v2 + c * o.a2
+        x.append([2 * o.a2, 2 * dt * (o.v2 + dt * o.a2 - 0.5)])
+        y.append(2 * c * pn / ((o.p1 + dt * o.v1) ** 2 + pn * pn + 1e-6))
+        ilo, ihi = admissible_interval(o.v2, -1.0, 0.8, dt)
+        kind.append(-1 if o.a2 <= ilo + tol else 1 if o.a2 >= ihi - tol else 0)
+    x, y, kind = np.array(x), np.array(y), np.array(kind)
+    interior = kind == 0
+    if interior.sum() < 3:
+        return None
+    xi = x[interior]
+    norms = np.linalg.norm(xi, axis=0)
+    if np.any(norms < 1e-9):
+        return None
+    sv = np.linalg.svd(xi / norms, compute_uv=False)
+    if sv[-1] <= 0 or sv[0] / sv[-1] > max_cond:
+        return None
+    active = interior.copy()
+    bounds = (10.0 ** lo, 10.0 ** hi)
+    w = lsq_linear(x[active], y[active], bounds, tol=1e-14, lsmr_tol="auto").x
+    for _ in range(5):
+        grad = x @ w - y
+        viol = ~active & (((kind == -1) & (grad < 0)) | ((kind == 1) & (grad > 0)))
+        if not viol.any():
+            break
+        active |= viol
+        w = lsq_linear(x[active], y[active], bounds, tol=1e-14, lsmr_tol="auto").x
+    return np.clip(np.log10(np.maximum(w, bounds[0])), lo, hi)
+
+
+def test_estimates_match_an_independent_numpy_scipy_reference():
+    """Every window of 12 closed-loop runs (random z, θ, seeds) and of noisy observations."""
+    rng = np.random.default_rng(33)
+    params = CavParams()
+    compared = informative = 0
+    for i in range(12):
+        traj = simulate(params, rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2), 300 + i)
+        obs = _observations(traj)
+        if i % 2:  # noisy actions: the fit is no longer exact, bounds get active
+            obs = [HdvObservation(o.p1, o.v1, o.p2, o.v2,
+                                  float(np.clip(o.a2 + rng.normal(0, 0.05), -1.0, 0.8)))
+                   for o in obs]
+        est = IrlEstimator()
+        for k, o in enumerate(obs):
+            th = est.make_step(o)
+            ref = _reference_estimate(obs[max(0, k - 19):k + 1])
+            compared += 1
+            if ref is None:
+                assert not est.informative
+                np.testing.assert_array_equal(th, [0.0, 0.0])
+            else:
+                informative += 1
+                assert est.informative
+                np.testing.assert_allclose(th, ref, atol=1e-6)
+    assert compared >= 300 and informative >= 100

@@ -52,7 +52,7 @@ def _box_lsq_gram(g00: float, g01: float, g11: float, r0: float, r1: float, lo: 
     """Exact ``argmin wᵀGw − 2rᵀw`` over ``[lo, hi]²`` (``G = XᵀX``, ``r = Xᵀy``): the
     unconstrained solution if it is in the box, else the best of the box's four edges."""
     det = g00 * g11 - g01 * g01
-    if det > 1e-14 * max(1.0, g00 * g11):
+    if det > 1e-14 * g00 * g11:  # scale-free: det / (g00 g11) = 1 − cos² of the columns
         w0, w1 = (g11 * r0 - g01 * r1) / det, (g00 * r1 - g01 * r0) / det
         if lo <= w0 <= hi and lo <= w1 <= hi:
             return w0, w1
