@@ -89,3 +89,42 @@ def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
         solver, kind = fastmod.fast_solver(nlp, 3, 0.2)
     assert kind == "sqp"
     assert not list(tmp_path.rglob("*.so"))
+
+
+def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
+    """Warm steps near the conflict point: both SQP tries (``fast``: daqp; ``nonconvex``: ipqp)
+    against IPOPT's warm solve of the same problem from the same warm start. Every accepted
+    answer is feasible and a KKT point by the numpy check of ``fast.kkt_residual``, and the
+    applied input equals IPOPT's on most steps (a different local optimum on the others)."""
+    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
+    rng = np.random.default_rng(13)
+    counts = {"fast": 0, "nonconvex": 0}
+    same = {"fast": 0, "nonconvex": 0}
+    for _ in range(12):
+        new, ref = CavMPC(fast=True), CavMPC(fast=False)
+        p1, p2 = rng.uniform(-0.9, -0.4, 2)
+        v1, v2 = rng.uniform(0.1, 0.5, 2)
+        w1, w2 = 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+        for _ in range(25):
+            state = [p1, v1, p2, v2]
+            if ref._x is not None:  # the same warm start for both
+                new._x, new._lam_x, new._lam_g = ref._x, ref._lam_x, ref._lam_g
+                new._prev = None
+            sn = new.solve(state, w1, w2)
+            sr = ref.solve(state, w1, w2)
+            if sn.status in counts:
+                counts[sn.status] += 1
+                same[sn.status] += abs(sn.u - sr.u) <= 1e-4
+                par = np.r_[state, w1, w2, 1.0]
+                assert new.violation(new._x, np.asarray(state)) <= 1e-6
+                assert fastmod.kkt_residual(entry["kkt"], new._x, par, new._lam_x, new._lam_g,
+                                            new._lbx, new._ubx, new._lbg,
+                                            new._ubg) <= fastmod.KKT_TOL
+            a2 = hdv_action(p2, v2, p1, v1, *w2)
+            p1, v1 = p1 + 0.2 * v1 + 0.02 * sr.u, v1 + 0.2 * sr.u
+            p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
+            if p1 >= 1.0:
+                break
+    assert counts["fast"] >= 100 and counts["nonconvex"] >= 10, counts
+    assert same["fast"] >= 0.97 * counts["fast"], (same, counts)
+    assert same["nonconvex"] >= 0.85 * counts["nonconvex"], (same, counts)

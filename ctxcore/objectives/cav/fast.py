@@ -62,19 +62,29 @@ def cache_dir() -> Path:
     return root / "cav"
 
 
+# Iteration caps of the ipqp SQP: a step it does not solve quickly goes to IPOPT (2–10 ms)
+# rather than through up to 20 SQP iterations of up to 1000 QP iterations (16 ms a try on the
+# worst run of 200 measured). Over those 200 runs: 8 / 25 send 0.9 % of warm steps to IPOPT
+# (5 / 25: 1.3 %, 3 / 50: 2.7 %) and cut the time spent in this solver by 2.9x.
+NONCONVEX_SQP_ITER = 8
+NONCONVEX_QP_ITER = 25
 QPSOL_OPTS: dict[str, dict[str, Any]] = {
     "daqp": {},
-    "ipqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "ipqp": {"print_iter": False, "print_header": False, "print_info": False,
+             "max_iter": NONCONVEX_QP_ITER},
 }
 
 
-def build_sqp(nlp: dict[str, Any], name: str = "cav_mpc_fast", qpsol: str = "daqp") -> Any:
-    """The uncompiled CasADi ``sqpmethod`` (QPs by ``qpsol``) for the NLP dict ``nlp``."""
+def build_sqp(nlp: dict[str, Any], name: str = "cav_mpc_fast", qpsol: str = "daqp",
+              **sqp_opts: Any) -> Any:
+    """The uncompiled CasADi ``sqpmethod`` (QPs by ``qpsol``) for the NLP dict ``nlp``;
+    ``sqp_opts`` override :data:`SQP_OPTS`."""
     opts: dict[str, Any] = {"qpsol": qpsol, "print_header": False, "print_iteration": False,
                             "print_status": False, "print_time": False, "error_on_fail": False,
                             "show_eval_warnings": False,
                             "qpsol_options": {"error_on_fail": False, **QPSOL_OPTS[qpsol]}}
     opts.update(SQP_OPTS)
+    opts.update(sqp_opts)
     return ca.nlpsol(name, "sqpmethod", nlp, opts)
 
 
@@ -189,8 +199,8 @@ def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
     carries state from one call to the next, which breaks determinism per seed; IPOPT warm:
     ~2 ms). ``ipqp`` cannot be generated as C, so this one runs uncompiled (~0.8 ms).
     """
-    return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp"), nlp, horizon, dt,
-                        "cav_mpc_nonconvex_step")
+    return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp", max_iter=NONCONVEX_SQP_ITER),
+                        nlp, horizon, dt, "cav_mpc_nonconvex_step")
 
 
 def kkt_function(nlp: dict[str, Any]) -> Any:
