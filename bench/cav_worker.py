@@ -21,7 +21,7 @@ from ctxcore.objectives.cav import CavParams, HdvObservation, IrlEstimator, run_
 from ctxcore.objectives.cav import mpc as mpc_mod
 from ctxcore.objectives.cav import sim as sim_mod
 
-FAST_STATUSES = ("fast", "nonconvex")  # the compiled SQP's and its second try's steps
+FAST_STATUSES = ("fast", "aug", "nonconvex")  # steps solved by the SQP tries of fast.py
 
 
 def main() -> None:

@@ -92,14 +92,15 @@ def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
 
 
 def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
-    """Warm steps near the conflict point: both SQP tries (``fast``: daqp; ``nonconvex``: ipqp)
-    against IPOPT's warm solve of the same problem from the same warm start. Every accepted
-    answer is feasible and a KKT point by the numpy check of ``fast.kkt_residual``, and the
-    applied input equals IPOPT's on most steps (a different local optimum on the others)."""
+    """Warm steps near the conflict point: the SQP tries (``fast``: daqp; ``aug``: daqp on the
+    augmented NLP; ``nonconvex``: ipqp) against IPOPT's warm solve of the same problem from the
+    same warm start. Every accepted answer is feasible and a KKT point by the numpy check of
+    ``fast.kkt_residual``, and the applied input equals IPOPT's on most steps (a different
+    local optimum on the others)."""
     entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
     rng = np.random.default_rng(13)
-    counts = {"fast": 0, "nonconvex": 0}
-    same = {"fast": 0, "nonconvex": 0}
+    counts = {"fast": 0, "aug": 0, "nonconvex": 0}
+    same = {"fast": 0, "aug": 0, "nonconvex": 0}
     for _ in range(12):
         new, ref = CavMPC(fast=True), CavMPC(fast=False)
         p1, p2 = rng.uniform(-0.9, -0.4, 2)
@@ -125,6 +126,7 @@ def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
             p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
             if p1 >= 1.0:
                 break
-    assert counts["fast"] >= 100 and counts["nonconvex"] >= 10, counts
+    second = counts["aug"] + counts["nonconvex"]  # steps where the plain daqp SQP failed
+    assert counts["fast"] >= 100 and counts["aug"] >= 10 and second >= 30, counts
     assert same["fast"] >= 0.97 * counts["fast"], (same, counts)
-    assert same["nonconvex"] >= 0.85 * counts["nonconvex"], (same, counts)
+    assert same["aug"] + same["nonconvex"] >= 0.85 * second, (same, counts)

@@ -4,9 +4,11 @@ compiled to C.
 IPOPT costs ~1 ms per call before its first iteration (it rebuilds its algorithm objects and the
 MUMPS instance on every solve), more than the whole step budget of a paper-scale study. Warm
 steps therefore first try CasADi's ``sqpmethod`` (exact Hessian, ``daqp`` QPs) from the shifted
-previous primal–dual solution; it typically converges in 1–2 iterations. About 16 % of warm
+previous primal–dual solution; it typically converges in 1–2 iterations. About 13 % of warm
 steps fail there because the Hessian of the Lagrangian is indefinite (``daqp`` needs a convex
-QP); those try the same SQP with ``ipqp`` QPs (:func:`nonconvex_step`). Each try is one call of
+QP); those try the same compiled SQP on :func:`augmented_nlp` (the constraints active in the
+warm start penalized: same solution, positive definite Hessian; 87 % of them succeed), and the
+rest the SQP with ``ipqp`` QPs (:func:`nonconvex_step`). Each try is one call of
 :func:`checked_step`, which shifts the warm start, solves, and computes the answer's KKT error —
 stationarity of the Lagrangian, sign and complementarity of the multipliers, scaled like IPOPT's
 ``tol`` (:func:`kkt_residual` is the same formula in numpy) — its largest constraint violation
@@ -120,7 +122,25 @@ def step_size(nx: int, ng: int, horizon: int) -> int:
     return 2 * nx + ng + 2 + 4 * (horizon + 1)
 
 
-def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name: str) -> Any:
+def augmented_nlp(nlp: dict[str, Any]) -> dict[str, Any]:
+    """``nlp`` with ``½ Σ ρ_i (x_i − t_i)² + ½ Σ σ_j (g_j − s_j)²`` added to its objective;
+    ``p = [p; ρ; t; σ; s]``. With ``t``, ``s`` the bounds of the constraints active at a
+    solution, that solution stays a KKT point with the same multipliers (the added terms and
+    their gradients vanish there), and their Hessian ``Σ σ_j ∇g_j ∇g_jᵀ`` (+ ``ρ`` on the
+    diagonal) makes the Hessian of the Lagrangian positive definite for large enough weights
+    wherever it is so on the active constraints' null space: an augmented-Lagrangian
+    convexification that keeps the solution, which ``daqp`` (convex QPs only) can then solve.
+    """
+    x, g = nlp["x"], nlp["g"]
+    nx, ng = x.shape[0], g.shape[0]
+    rho, t, sig, s = (ca.SX.sym(n, m) for n, m in (("rho", nx), ("t", nx), ("sig", ng),
+                                                    ("s", ng)))
+    f = nlp["f"] + 0.5 * ca.dot(rho, (x - t) ** 2) + 0.5 * ca.dot(sig, (g - s) ** 2)
+    return {"x": x, "p": ca.vertcat(nlp["p"], rho, t, sig, s), "f": f, "g": g}
+
+
+def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name: str,
+                 penalty: float | None = None) -> Any:
     """One warm MPC step as a single function, so that Python calls it once per step.
 
     ``(prev, p, bounds) -> out``: ``prev`` is the previous step's ``out`` (only its leading
@@ -130,7 +150,9 @@ def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name
     ``out = [x; lam_x; lam_g; kkt; viol; p1; v1; p2; v2]`` adds the solution's scaled KKT error
     (:func:`kkt_residual`, same formula), its largest bound or constraint violation and the
     predicted trajectories ``(horizon + 1,)`` of both cars (initial state first, sampling
-    time ``dt``).
+    time ``dt``). With ``penalty``, ``solver`` solves :func:`augmented_nlp` of ``nlp`` with
+    weight ``penalty`` on every constraint whose warm-start multiplier exceeds ``1e-6`` (its
+    target the bound of the multiplier's sign); the KKT error is always that of ``nlp``.
     """
     h = horizon
     nx, ng = nlp["x"].shape[0], nlp["g"].shape[0]
@@ -144,8 +166,18 @@ def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name
 
     lbx, ubx = bounds[:nx], bounds[nx:2 * nx]
     lbg, ubg = bounds[2 * nx:2 * nx + ng], bounds[2 * nx + ng:]
-    sol = solver(x0=shift(prev[:nx]), p=par, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
-                 lam_x0=shift(prev[nx:2 * nx]), lam_g0=shift(prev[2 * nx:2 * nx + ng]))
+    lam_x0, lam_g0 = shift(prev[nx:2 * nx]), shift(prev[2 * nx:2 * nx + ng])
+    p_solver = par
+    if penalty is not None:
+        def active(lam: Any, lo: Any, hi: Any) -> tuple[Any, Any]:
+            weight = ca.if_else(ca.fabs(lam) > 1e-6, penalty, 0.0)
+            # finite targets: an infinite bound is never the active one (weight 0 there)
+            return weight, ca.if_else(lam > 0, ca.fmin(hi, 1e3), ca.fmax(lo, -1e3))
+        rho, t = active(lam_x0, lbx, ubx)
+        sig, s = active(lam_g0, lbg, ubg)
+        p_solver = ca.vertcat(par, rho, t, sig, s)
+    sol = solver(x0=shift(prev[:nx]), p=p_solver, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
+                 lam_x0=lam_x0, lam_g0=lam_g0)
     x, lam_x, lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
     grad, g = kkt_function(nlp)(x, par, lam_g)
     grad = grad + lam_x
@@ -171,10 +203,21 @@ def checked_step(solver: Any, nlp: dict[str, Any], horizon: int, dt: float, name
     return ca.Function(name, [prev, par, bounds], [out])
 
 
-def fast_solver(nlp: dict[str, Any], horizon: int, dt: float) -> tuple[Any, str]:
-    """``(step, kind)``: the :func:`checked_step` of the ``daqp`` SQP, compiled
-    (``"compiled"``), else uncompiled (``"sqp"``)."""
-    step = checked_step(build_sqp(nlp), nlp, horizon, dt, "cav_mpc_fast_step")
+# weight of the augmented NLP's penalties: on the failed steps of 40 runs 1e1–1e3 rescued about as
+# many (1e3 slightly most), 1e4 fewer (the QPs get ill-conditioned)
+AUG_PENALTY = 1e3
+
+
+def fast_solver(nlp: dict[str, Any], horizon: int, dt: float,
+                penalty: float | None = None) -> tuple[Any, str]:
+    """``(step, kind)``: the :func:`checked_step` of the ``daqp`` SQP (on the
+    :func:`augmented_nlp` with ``penalty``, if given), compiled (``"compiled"``), else
+    uncompiled (``"sqp"``)."""
+    if penalty is None:
+        step = checked_step(build_sqp(nlp), nlp, horizon, dt, "cav_mpc_fast_step")
+    else:
+        step = checked_step(build_sqp(augmented_nlp(nlp), "cav_mpc_aug"), nlp, horizon, dt,
+                            "cav_mpc_aug_step", penalty)
     if os.environ.get("CTX_CAV_COMPILE", "1") == "0":
         return step, "sqp"
     try:
@@ -186,18 +229,20 @@ def fast_solver(nlp: dict[str, Any], horizon: int, dt: float) -> tuple[Any, str]
 
 
 def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
-    """The :func:`checked_step` of ``sqpmethod`` with ``ipqp`` QPs: the second try when the
-    compiled SQP fails.
+    """The :func:`checked_step` of ``sqpmethod`` with ``ipqp`` QPs: the last try before IPOPT
+    when the compiled SQPs fail.
 
     Near the conflict point and for small weights the Hessian of the Lagrangian is indefinite
     (the log barrier of eq. 11 curves down across the line of equal distance; 97 % of the
     compiled SQP's failures), and ``daqp`` only solves strictly convex QPs, so that SQP stops
     at its first QP. CasADi's interior-point ``ipqp`` still returns the KKT point of such a QP
     (its linear solver is an LDLᵀ without inertia requirements), so the SQP converges to the
-    same local solution where the reduced Hessian is positive definite. Measured on the failed
-    steps of 40 runs: 142 of 150 accepted by the KKT check (qpOASES: as many, but its hot start
-    carries state from one call to the next, which breaks determinism per seed; IPOPT warm:
-    ~2 ms). ``ipqp`` cannot be generated as C, so this one runs uncompiled (~0.8 ms).
+    same local solution where the reduced Hessian is positive definite. Measured on the steps of
+    40 runs the plain compiled SQP failed: 142 of 150 accepted by the KKT check (qpOASES: as
+    many, but its hot start carries state from one call to the next, which breaks determinism
+    per seed; IPOPT warm: ~2 ms). ``ipqp`` cannot be generated as C, so this one runs
+    uncompiled (~0.8 ms; it prints CasADi's "LDL factorization has zeros in D" warning on
+    about one step in 700).
     """
     return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp", max_iter=NONCONVEX_SQP_ITER),
                         nlp, horizon, dt, "cav_mpc_nonconvex_step")

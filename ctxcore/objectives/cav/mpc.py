@@ -22,12 +22,14 @@ default. Measured alternatives, rejected: a sparse formulation keeping the state
 iterations), a limited-memory Hessian (10x slower, with fallbacks), and ``sqpmethod`` with
 ``qrqp`` (seconds per solve on this non-convex problem).
 
-**Fast path.** Warm steps first try the compiled SQP solver of ``fast.py`` (``daqp`` QPs), then,
-if that fails (an indefinite Hessian next to the conflict point), the uncompiled SQP with
-``ipqp`` QPs — each one call of a checked-step function that also computes the KKT error and the
-feasibility of its answer, accepted only at a KKT point within ``KKT_TOL`` with violations
-``≤ FEAS_TOL``; otherwise the IPOPT path above runs unchanged. Cold starts always use IPOPT.
-``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
+**Fast path.** Warm steps first try the compiled SQP solver of ``fast.py`` (``daqp`` QPs); if
+that fails (an indefinite Hessian, mostly next to the conflict point) the same compiled SQP on
+the augmented NLP that penalizes the constraints active in the warm start (same solution, convex
+QPs), then the uncompiled SQP with ``ipqp`` QPs — each one call of a checked-step function that
+also computes the KKT error and the feasibility of its answer, accepted only at a KKT point of
+eq. (14) within ``KKT_TOL`` with violations ``≤ FEAS_TOL``; otherwise the IPOPT path above runs
+unchanged. Cold starts always use IPOPT. ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the
+plain IPOPT controller.
 
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
@@ -46,6 +48,7 @@ import casadi as ca
 import numpy as np
 
 from ctxcore.objectives.cav.fast import (
+    AUG_PENALTY,
     KKT_TOL,
     fast_enabled,
     fast_solver,
@@ -132,6 +135,7 @@ def get_solvers(horizon: int, dt: float, v_ref: float, eps: float, r: float) -> 
         if fast_enabled():
             nlp = _nlp(horizon, dt, v_ref, eps, r, slack=False)
             entry["fast"], entry["fast_kind"] = fast_solver(nlp, horizon, dt)
+            entry["aug"], entry["aug_kind"] = fast_solver(nlp, horizon, dt, AUG_PENALTY)
             entry["nonconvex"] = nonconvex_step(nlp, horizon, dt)
             entry["kkt"] = kkt_function(nlp)
         _SOLVERS[key] = entry
@@ -250,7 +254,7 @@ class CavMPC:
         warm = self._x is not None
         if warm and self.fast and "fast" in self._solvers:
             par_dm = ca.DM(par)
-            for key in ("fast", "nonconvex"):
+            for key in ("fast", "aug", "nonconvex"):
                 out = self._try_fast(key, par_dm)
                 if out is not None:
                     self.fast_steps += 1
