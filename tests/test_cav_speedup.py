@@ -25,25 +25,34 @@ def test_fast_solver_is_available(_build_cache):
     assert _build_cache["fast_kind"] in ("compiled", "sqp")
 
 
+def _random_case(rng, p_range, v_range):
+    """A random initial ``[p1, v1, p2, v2]`` and the weights ``ω1``, ``ω2`` (10^U[-2, 2])."""
+    p1, p2 = rng.uniform(*p_range, 2)
+    v1, v2 = rng.uniform(*v_range, 2)
+    return [p1, v1, p2, v2], 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+
+
+def _advance(state, u, w2):
+    """One closed-loop step: the CAV applies ``u``, the HDV its IRL action (eq. 6)."""
+    p1, v1, p2, v2 = state
+    a2 = hdv_action(p2, v2, p1, v1, *w2)
+    return [p1 + 0.2 * v1 + 0.02 * u, v1 + 0.2 * u, p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2]
+
+
 def test_same_inputs_on_closed_loop_states():
     rng = np.random.default_rng(7)
     compared = fast_steps = 0
     for _ in range(6):
         fast, plain = CavMPC(fast=True), CavMPC(fast=False)
-        p1, p2 = rng.uniform(-2.0, -1.5, 2)
-        v1, v2 = rng.uniform(0.2, 0.5, 2)
-        w1, w2 = 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+        state, w1, w2 = _random_case(rng, (-2.0, -1.5), (0.2, 0.5))
         for _ in range(40):
-            sf = fast.solve([p1, v1, p2, v2], w1, w2)
-            sp = plain.solve([p1, v1, p2, v2], w1, w2)
+            sf = fast.solve(state, w1, w2)
+            sp = plain.solve(state, w1, w2)
             assert sf.mode == sp.mode
             assert abs(sf.u - sp.u) <= 1e-4
             compared += 1
-            a2 = hdv_action(p2, v2, p1, v1, *w2)
-            a1 = sp.u
-            p1, v1 = p1 + 0.2 * v1 + 0.02 * a1, v1 + 0.2 * a1
-            p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
-            if p1 >= 1.0:
+            state = _advance(state, sp.u, w2)
+            if state[0] >= 1.0:
                 break
         assert plain.fast_steps == 0
         fast_steps += fast.fast_steps
@@ -103,11 +112,8 @@ def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
     same = {"fast": 0, "aug": 0, "nonconvex": 0}
     for _ in range(12):
         new, ref = CavMPC(fast=True), CavMPC(fast=False)
-        p1, p2 = rng.uniform(-0.9, -0.4, 2)
-        v1, v2 = rng.uniform(0.1, 0.5, 2)
-        w1, w2 = 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+        state, w1, w2 = _random_case(rng, (-0.9, -0.4), (0.1, 0.5))
         for _ in range(25):
-            state = [p1, v1, p2, v2]
             if ref._x is not None:  # the same warm start for both
                 new._x, new._lam_x, new._lam_g = ref._x, ref._lam_x, ref._lam_g
                 new._prev = None
@@ -121,10 +127,8 @@ def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
                 assert fastmod.kkt_residual(entry["kkt"], new._x, par, new._lam_x, new._lam_g,
                                             new._lbx, new._ubx, new._lbg,
                                             new._ubg) <= fastmod.KKT_TOL
-            a2 = hdv_action(p2, v2, p1, v1, *w2)
-            p1, v1 = p1 + 0.2 * v1 + 0.02 * sr.u, v1 + 0.2 * sr.u
-            p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
-            if p1 >= 1.0:
+            state = _advance(state, sr.u, w2)
+            if state[0] >= 1.0:
                 break
     second = counts["aug"] + counts["nonconvex"]  # steps where the plain daqp SQP failed
     assert counts["fast"] >= 100 and counts["aug"] >= 10 and second >= 30, counts
