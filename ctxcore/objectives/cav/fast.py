@@ -28,6 +28,8 @@ compilation and ``CTX_CAV_FAST=0`` disables the SQP path entirely (IPOPT only).
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import hashlib
 import os
 import subprocess
@@ -228,6 +230,37 @@ def fast_solver(nlp: dict[str, Any], horizon: int, dt: float,
         return step, "sqp"
 
 
+_LIBC = ctypes.CDLL(None)
+
+
+@contextlib.contextmanager
+def quiet_stderr() -> Any:
+    """File descriptor 2 to /dev/null for the duration (C stdio flushed on both ends).
+
+    For :func:`nonconvex_step` calls only: CasADi's LDLᵀ inside ``ipqp`` prints "LDL
+    factorization has zeros in D" to the C-level stderr whenever a pivot is exactly zero — on
+    about one such call in ten, i.e. hundreds of lines a minute in a study — and there is no
+    option to turn it off. The step's own result is checked (KKT, feasibility) regardless.
+    Whatever another thread writes to fd 2 during the ~1 ms call is lost too; the simulations
+    run single-threaded in their processes.
+    """
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr: nothing to silence
+        yield
+        return
+    try:
+        _LIBC.fflush(None)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        os.close(null)
+        yield
+    finally:
+        _LIBC.fflush(None)
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
     """The :func:`checked_step` of ``sqpmethod`` with ``ipqp`` QPs: the last try before IPOPT
     when the compiled SQPs fail.
@@ -241,8 +274,7 @@ def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
     40 runs the plain compiled SQP failed: 142 of 150 accepted by the KKT check (qpOASES: as
     many, but its hot start carries state from one call to the next, which breaks determinism
     per seed; IPOPT warm: ~2 ms). ``ipqp`` cannot be generated as C, so this one runs
-    uncompiled (~0.8 ms; it prints CasADi's "LDL factorization has zeros in D" warning on
-    about one step in 700).
+    uncompiled (~0.8 ms; call it inside :func:`quiet_stderr`).
     """
     return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp", max_iter=NONCONVEX_SQP_ITER),
                         nlp, horizon, dt, "cav_mpc_nonconvex_step")

@@ -54,6 +54,7 @@ from ctxcore.objectives.cav.fast import (
     fast_solver,
     kkt_function,
     nonconvex_step,
+    quiet_stderr,
     step_size,
 )
 
@@ -319,7 +320,11 @@ class CavMPC:
                 self._x, self._lam_x, self._lam_g)
             prev = ca.DM(buf)
         try:  # positional DMs: a dict of numpy arrays costs more than the solve itself
-            out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
+            if key == "nonconvex":
+                with quiet_stderr():  # ipqp's LDLᵀ warns on exact zero pivots (fast.py)
+                    out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
+            else:
+                out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
         except Exception:  # noqa: BLE001 - the IPOPT path takes over
             return None
         out = out_dm.full().ravel()
