@@ -25,25 +25,34 @@ def test_fast_solver_is_available(_build_cache):
     assert _build_cache["fast_kind"] in ("compiled", "sqp")
 
 
+def _random_case(rng, p_range, v_range):
+    """A random initial ``[p1, v1, p2, v2]`` and the weights ``ω1``, ``ω2`` (10^U[-2, 2])."""
+    p1, p2 = rng.uniform(*p_range, 2)
+    v1, v2 = rng.uniform(*v_range, 2)
+    return [p1, v1, p2, v2], 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+
+
+def _advance(state, u, w2):
+    """One closed-loop step: the CAV applies ``u``, the HDV its IRL action (eq. 6)."""
+    p1, v1, p2, v2 = state
+    a2 = hdv_action(p2, v2, p1, v1, *w2)
+    return [p1 + 0.2 * v1 + 0.02 * u, v1 + 0.2 * u, p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2]
+
+
 def test_same_inputs_on_closed_loop_states():
     rng = np.random.default_rng(7)
     compared = fast_steps = 0
     for _ in range(6):
         fast, plain = CavMPC(fast=True), CavMPC(fast=False)
-        p1, p2 = rng.uniform(-2.0, -1.5, 2)
-        v1, v2 = rng.uniform(0.2, 0.5, 2)
-        w1, w2 = 10.0 ** rng.uniform(-2, 2, 2), 10.0 ** rng.uniform(-2, 2, 2)
+        state, w1, w2 = _random_case(rng, (-2.0, -1.5), (0.2, 0.5))
         for _ in range(40):
-            sf = fast.solve([p1, v1, p2, v2], w1, w2)
-            sp = plain.solve([p1, v1, p2, v2], w1, w2)
+            sf = fast.solve(state, w1, w2)
+            sp = plain.solve(state, w1, w2)
             assert sf.mode == sp.mode
             assert abs(sf.u - sp.u) <= 1e-4
             compared += 1
-            a2 = hdv_action(p2, v2, p1, v1, *w2)
-            a1 = sp.u
-            p1, v1 = p1 + 0.2 * v1 + 0.02 * a1, v1 + 0.2 * a1
-            p2, v2 = p2 + 0.2 * v2 + 0.02 * a2, v2 + 0.2 * a2
-            if p1 >= 1.0:
+            state = _advance(state, sp.u, w2)
+            if state[0] >= 1.0:
                 break
         assert plain.fast_steps == 0
         fast_steps += fast.fast_steps
@@ -86,6 +95,42 @@ def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
     from ctxcore.objectives.cav.mpc import _nlp
     nlp = _nlp(3, 0.2, 0.5, 1e-6, 0.2, slack=False)
     with pytest.warns(RuntimeWarning, match="uncompiled"):
-        solver, kind = fastmod.fast_solver(nlp)
+        solver, kind = fastmod.fast_solver(nlp, 3, 0.2)
     assert kind == "sqp"
     assert not list(tmp_path.rglob("*.so"))
+
+
+def test_sqp_steps_match_ipopt_on_the_same_problems_near_the_conflict_point():
+    """Warm steps near the conflict point: the SQP tries (``fast``: daqp; ``aug``: daqp on the
+    augmented NLP; ``nonconvex``: ipqp) against IPOPT's warm solve of the same problem from the
+    same warm start. Every accepted answer is feasible and a KKT point by the numpy check of
+    ``fast.kkt_residual``, and the applied input equals IPOPT's on most steps (a different
+    local optimum on the others)."""
+    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
+    rng = np.random.default_rng(13)
+    counts = {"fast": 0, "aug": 0, "nonconvex": 0}
+    same = {"fast": 0, "aug": 0, "nonconvex": 0}
+    for _ in range(12):
+        new, ref = CavMPC(fast=True), CavMPC(fast=False)
+        state, w1, w2 = _random_case(rng, (-0.9, -0.4), (0.1, 0.5))
+        for _ in range(25):
+            if ref._x is not None:  # the same warm start for both
+                new._x, new._lam_x, new._lam_g = ref._x, ref._lam_x, ref._lam_g
+                new._prev = None
+            sn = new.solve(state, w1, w2)
+            sr = ref.solve(state, w1, w2)
+            if sn.status in counts:
+                counts[sn.status] += 1
+                same[sn.status] += abs(sn.u - sr.u) <= 1e-4
+                par = np.r_[state, w1, w2, 1.0]
+                assert new.violation(new._x, np.asarray(state)) <= 1e-6
+                assert fastmod.kkt_residual(entry["kkt"], new._x, par, new._lam_x, new._lam_g,
+                                            new._lbx, new._ubx, new._lbg,
+                                            new._ubg) <= fastmod.KKT_TOL
+            state = _advance(state, sr.u, w2)
+            if state[0] >= 1.0:
+                break
+    second = counts["aug"] + counts["nonconvex"]  # steps where the plain daqp SQP failed
+    assert counts["fast"] >= 100 and counts["aug"] >= 10 and second >= 30, counts
+    assert same["fast"] >= 0.97 * counts["fast"], (same, counts)
+    assert same["aug"] + same["nonconvex"] >= 0.85 * second, (same, counts)
