@@ -81,6 +81,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "cav-presets")
+    ap.add_argument("--result", default="cav_presets", help="bench/results/NAME.json")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -111,11 +112,12 @@ def main() -> None:
                     "study_seconds": secs if c["controller"] == "adaptive1" else None,
                     "study_evaluations": summary["progress"]["evaluations"],
                     "scenario_hash": table["scenario_hash"],
+                    "objective_spec": yaml.safe_load(spec.read_text())["objective"],
                 })
                 print(f"{rows[-1]['preset']:>11} seed {seed} {c['controller']:>12}: "
                       f"safe {c['safe']}/{c['runs']} (unsafe 95 % ≤ {hi:.4f}), "
                       f"travel {c['travel_time']:.2f} s", flush=True)
-    write_result("cav_presets", {"budget": vars(args) | {"out": str(args.out)}, "rows": rows},
+    write_result(args.result, {"budget": vars(args) | {"out": str(args.out)}, "rows": rows},
                  "python bench/bench_cav_presets.py " + " ".join(sys.argv[1:]))
 
 

@@ -113,12 +113,16 @@ class StudyDriver:
         self.surrogate = Surrogate(self.variables, self.contexts, kernel=sg.kernel,
                                    max_points=sg.max_points, replacement=sg.replacement,
                                    warp=sg.warp, noise=sg.noise)
-        # one GP per constrained outcome, on the same points as the target's
+        # one GP per constrained outcome, on the same points as the target's (known noise
+        # where the aggregate has a known variance: a mean or a rate, not a min or max)
+        outcomes = spec.objective.outcomes
         self.constraints: dict[str, ConstraintModel] = {
             c.metric: ConstraintModel(
                 Surrogate(self.variables, self.contexts, kernel=sg.kernel,
-                          max_points=sg.max_points, replacement=sg.replacement, noise=sg.noise),
-                c.op, bound(c, spec.objective.outcomes[c.metric]))
+                          max_points=sg.max_points, replacement=sg.replacement,
+                          noise=sg.noise if outcomes[c.metric].aggregate in ("mean", "rate")
+                          else "learned"),
+                c.op, bound(c, outcomes[c.metric]))
             for c in spec.objective.parsed_constraints}
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
@@ -343,7 +347,8 @@ class StudyDriver:
             self.surrogate.add(z, theta, self.spec.sign * target[0], request.outer,
                                yvar=target[1] if known else None)
             for (y, var), c in zip(others, self.constraints.values(), strict=True):
-                c.surrogate.add(z, theta, y, request.outer, yvar=var if known else None)
+                c.surrogate.add(z, theta, y, request.outer,
+                                yvar=var if c.surrogate.noise == "known" else None)
         self._inner += 1
         self._pending = None
 

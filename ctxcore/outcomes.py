@@ -3,7 +3,8 @@
 An evaluation's runs are summarized once (:func:`ctxcore.executors.summarize_runs`: mean, min,
 max and sd of every metric, in seed order); an outcome is read from that summary, so a study
 restored from SQL sees exactly the numbers the uninterrupted one saw. Each outcome is aggregated
-(``mean``, or ``rate`` of a 0/1 indicator smoothed to ``(k + ½) / (n + 1)``) and transformed
+(``mean``, ``rate`` of a 0/1 indicator smoothed to ``(k + ½) / (n + 1)``, or the ``min`` or
+``max`` run) and transformed
 (``none``, ``log``, ``logit``) before its GP sees it; the variance of the aggregate goes through
 the transform to first order (the delta method) for ``surrogate.noise: known``.
 """
@@ -56,6 +57,8 @@ def outcome(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: 
         k = mean * n_runs
         agg = (k + 0.5) / (n_runs + 1.0)
         var: float | None = agg * (1.0 - agg) / n_runs
+    elif spec.aggregate in ("min", "max"):  # the worst or best run; its variance is unknown
+        agg, var = float(stats[spec.aggregate]), None
     else:
         agg = mean
         sd = stats.get("sd")

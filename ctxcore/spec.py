@@ -33,13 +33,15 @@ class OutcomeSpec(_Model):
     """How one per-run metric is aggregated over an evaluation's runs and modelled.
 
     ``aggregate: mean`` averages the metric; ``rate`` treats it as a 0/1 indicator and uses
-    ``(k + ½) / (n + 1)`` (never exactly 0 or 1, so ``logit`` stays finite). The GP models the
-    transformed aggregate: ``none``, ``log`` (positive metrics spanning orders of magnitude) or
-    ``logit`` (rates).
+    ``(k + ½) / (n + 1)`` (never exactly 0 or 1, so ``logit`` stays finite); ``min`` and ``max``
+    take the worst or best run (e.g. the smallest distance any run came to a collision: a
+    continuous margin that a GP models far better than a rate of rare events). The GP models
+    the transformed aggregate: ``none``, ``log`` (positive metrics spanning orders of
+    magnitude) or ``logit`` (rates).
     """
 
     transform: Literal["none", "log", "logit"] = "none"
-    aggregate: Literal["mean", "rate"] = "mean"
+    aggregate: Literal["mean", "rate", "min", "max"] = "mean"
 
 
 _CONSTRAINT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=)\s*([-+0-9.eE]+)\s*$")
@@ -262,6 +264,11 @@ class StudySpec(_Model):
         if self.objective.constraints and self.surrogate.replacement != "fifo":
             raise ValueError("objective.constraints need surrogate.replacement 'fifo' (every "
                              "outcome's GP keeps the same points)")
+        obj = self.objective
+        if self.surrogate.noise == "known" and obj.target != "value" and \
+                obj.outcomes[obj.target].aggregate in ("min", "max"):
+            raise ValueError("surrogate.noise 'known' needs the target's aggregate to be 'mean' "
+                             "or 'rate' (the variance of a min or max over runs is not known)")
         if self.surrogate.noise == "known" and self.objective.simulations < 2:
             raise ValueError("surrogate.noise 'known' estimates each evaluation's noise from "
                              "its runs: it needs objective.simulations >= 2 (or use 'learned')")

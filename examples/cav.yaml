@@ -1,9 +1,13 @@
 # The CAV example (DESIGN.md §3) with safety as a constraint instead of a 1e4 collision penalty
 # folded into one scalar J: the study minimizes the mean travel time (its own GP, log scale)
-# subject to "no collision in the evaluation's runs" (the safe rate, its own GP, logit scale),
-# with z* the evaluated weights of best posterior travel time that are feasible with
-# probability >= 1 - delta. examples/paper.yaml keeps the paper's exact scalar-J setting.
-# With 20 runs the smoothed safe rate (k + 1/2)/21 is >= 0.95 only when all 20 runs are safe.
+# subject to every run of the evaluation keeping the cars at least 0.25 m apart (the smallest
+# min_distance over the runs, its own GP; the safety radius is 0.2 m), with z* the evaluated
+# weights of best posterior travel time that are feasible with probability >= 1 - delta.
+# examples/paper.yaml keeps the paper's exact scalar-J setting.
+# A rate constraint ("safe >= 0.95", aggregate: rate) is offered too, but with 10-20 runs per
+# evaluation an all-safe evaluation's smoothed rate barely clears such a bound and its logit
+# carries a binomial variance of ~2: measured on a small study, its z* were 1.3-5.4x (median
+# 2.5x) slower than the fastest all-safe design of their context (bench/results/cav_presets_rate.json).
 name: cav-constrained
 objective:
   name: cav_intersection
@@ -13,9 +17,9 @@ objective:
   seeds: independent
   outcomes:
     travel_time: {transform: log}
-    safe: {transform: logit, aggregate: rate}
+    min_distance: {transform: log, aggregate: min}
   target: travel_time
-  constraints: ["safe >= 0.95"]
+  constraints: ["min_distance >= 0.25"]
 sense: minimize
 contexts:
   - {name: log10_w21, low: -2, high: 2}

@@ -444,8 +444,19 @@ def test_outcome_aggregates_and_their_variances():
     assert var == pytest.approx(np.var([2, 8, 5, 5], ddof=1) / 4 / 25.0)
     assert bound(Constraint("safe", ">=", 0.999), OutcomeSpec(transform="logit")) == \
         pytest.approx(math.log(0.999 / 0.001))
+    assert outcome(summary, "t", OutcomeSpec(aggregate="min"), 4) == (2.0, None)
+    y, var = outcome(summary, "t", OutcomeSpec(aggregate="max", transform="log"), 4)
+    assert (y, var) == (pytest.approx(math.log(8.0)), None)
     with pytest.raises(StudyStateError, match="no metric 'collision'"):
         outcome(summary, "collision", OutcomeSpec(), 4)
+    # with known noise, a min/max outcome's GP learns its noise; a mean's is given
+    sp = constrained_spec()
+    d = sp.model_dump(mode="json")
+    d["surrogate"]["noise"] = "known"
+    d["objective"]["outcomes"] = {"g": {"aggregate": "min"}}
+    driver = StudyDriver(StudySpec.model_validate(d))
+    assert driver.surrogate.noise == "known"
+    assert driver.constraints["g"].surrogate.noise == "learned"
 
 
 def test_constrained_recommendation_is_feasible_with_probability_1_minus_delta():
