@@ -55,8 +55,9 @@ def warp_variances(warp: str, y: np.ndarray, var: np.ndarray) -> np.ndarray:
 
 
 #: Known noise variances are floored at this fraction of the targets' variance: a batch of
-#: identical runs (sd 0) would otherwise make the GP interpolate exactly and ill-condition it.
-KNOWN_NOISE_FLOOR = 1e-6
+#: identical runs (sd 0) would otherwise make the GP interpolate exactly and ill-condition it
+#: (and below about 1e-6 standardized GPyTorch rounds the noise up with a warning per fit).
+KNOWN_NOISE_FLOOR = 1e-5
 
 #: Quasi-MC samples of the noisy expected improvement (``inner.acquisition: qlognei``).
 NEI_SAMPLES = 128
