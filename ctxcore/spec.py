@@ -83,7 +83,8 @@ class ObjectiveSpec(_Model):
     simulations: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 20
     batch_size: Annotated[int, Field(ge=1, le=MAX_SIMULATIONS)] = 5
     seeds: Literal["common", "independent"] = "common"
-    #: per-run metrics to model, each with its own GP (``value`` needs no entry)
+    #: how per-run metrics are aggregated and transformed; the target and every constrained
+    #: outcome get a GP of their own (``value`` needs no entry)
     outcomes: Annotated[dict[str, OutcomeSpec], Field(max_length=8)] = Field(
         default_factory=dict)
     #: the outcome the study optimizes in ``sense``
