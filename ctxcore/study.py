@@ -115,7 +115,8 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
     t0 = time.perf_counter()
     while (req := driver.ask()) is not None:
         ev = evaluate_request(executor, fn, req, spec.objective.batch_size)
-        driver.tell(req, ev.value, ev.variance, summarize_runs(ev.runs) if ev.runs else None)
+        summary = summarize_runs(ev.runs) if ev.runs else None  # once: variance and outcomes
+        driver.tell(req, ev.value, value_variance(summary, len(ev.runs)), summary)
         evaluations.append(ev)
         if progress is not None:
             progress(driver, ev)

@@ -71,6 +71,15 @@ class AcqOptions:
     raw_samples: int = 256
 
 
+def marginal_posterior(model: Any, X: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and variance ``(n,)`` at unit rows ``X (n, d)``, one point per t-batch
+    (marginal variances without the n × n joint covariance), read inside ``no_grad`` (the
+    posterior is lazy)."""
+    with torch.no_grad(), exact():
+        post = model.posterior(X.unsqueeze(-2))
+        return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
+
+
 @dataclass(frozen=True)
 class ConstraintModel:
     """A constraint ``g(z, θ) <= bound`` (or ``>=``) on an outcome modelled by its own GP."""
@@ -88,10 +97,8 @@ class ConstraintModel:
         (logs, so that points far from feasible still rank by how far)."""
         from scipy.stats import norm
 
-        with torch.no_grad(), exact():  # one point per t-batch: marginal variances
-            post = self.surrogate.model.posterior(X.unsqueeze(-2))
-            mu, sd = post.mean.numpy()[:, 0, 0], np.sqrt(post.variance.numpy()[:, 0, 0])
-        z = (self.bound - mu) / np.maximum(sd, 1e-12)
+        mu, var = marginal_posterior(self.surrogate.model, X)
+        z = (self.bound - mu) / np.maximum(np.sqrt(var), 1e-12)
         return norm.logcdf(z if self.op == "<=" else -z)
 
 
@@ -345,10 +352,7 @@ class Surrogate(HyperparameterBacked):
         z = np.atleast_2d(z)
         theta = np.broadcast_to(np.atleast_2d(theta), (len(z), self.contexts.dim))
         X = np.hstack([self.variables.to_unit(z), self.contexts.to_unit(theta)])
-        # one point per t-batch: marginal variances without the n x n joint covariance
-        with torch.no_grad(), exact():  # lazy: read mean and variance inside the block
-            post = self.model.posterior(torch.tensor(X, dtype=DTYPE).unsqueeze(-2))
-            return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
+        return marginal_posterior(self.model, torch.tensor(X, dtype=DTYPE))
 
     # -- persistence -----------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
