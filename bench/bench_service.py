@@ -82,11 +82,17 @@ def bench_policy(rate: float, seconds: float, tmp: Path) -> dict:
 
 
 def _evaluate_once(executor, z, theta, seeds) -> float:
+    from ctxcore.executors import Batch, results_of, split_batches
     from ctxcore.objectives.registry import ObjectiveHandle
+    from ctxcore.runner import BatchRunner, Job, MemorySink
 
     t0 = time.perf_counter()
-    runs = executor.evaluate(ObjectiveHandle("cav_intersection", {}), z, theta, seeds, 5)
-    assert len(runs) == len(seeds)
+    handle = ObjectiveHandle("cav_intersection", {})
+    jobs = [Job(i, Batch.repeat(handle, z, theta, b))
+            for i, b in enumerate(split_batches(seeds, 5))]
+    sink: MemorySink[int] = MemorySink()
+    BatchRunner(executor).run(jobs, sink)
+    assert len(results_of(sink.outcomes)) == len(seeds)
     return time.perf_counter() - t0
 
 

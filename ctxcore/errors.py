@@ -36,3 +36,21 @@ class StudyStateError(CtxError, RuntimeError):
 
 class NotFittedError(CtxError, RuntimeError):
     """A model or policy was used before it had any data."""
+
+
+class ExecutorError(CtxError, RuntimeError):
+    """Base class of the errors an executor raises about itself, not about the objective."""
+
+
+class BatchLost(ExecutorError):
+    """A batch was lost through no fault of its own (its worker or the broker went away while it
+    was queued or running). The batch runner resubmits it without counting an attempt."""
+
+
+class ExecutorUnavailable(ExecutorError):
+    """The executor cannot take work right now (the broker is unreachable); try again later."""
+
+
+class WorkerLost(ExecutorError):
+    """The worker process running a batch died (killed, out of memory). Counted as a failed
+    attempt, since the batch itself may be what killed it."""

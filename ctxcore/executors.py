@@ -1,8 +1,25 @@
-"""Executors: where the runs of one evaluation ``J(z, θ)`` happen.
+"""Executors: where batches of runs happen, behind one contract.
 
-An evaluation is split into batches of seeds; each batch is one unit of work (a pool task here, a
-Celery task in the service). Results come back in any order and are put back in seed order, so
-the aggregate never depends on arrival order (DESIGN.md §6).
+A *run* is one call ``f(z, θ, seed)`` of an objective; a :class:`Batch` is the unit of work an
+executor takes (a pool task here, a Celery task in the service). The contract, the same for every
+implementation:
+
+* :meth:`Executor.submit` ``(batch) -> Future[BatchOutcome]``; the outcome holds the runs'
+  normalized results in the batch's order, the worker that ran them and its seconds;
+* the future fails with :class:`~ctxcore.errors.ObjectiveError` when the objective raised or
+  returned NaN/inf (the message names the seed), with :class:`~ctxcore.errors.BatchLost` when the
+  batch was lost through no fault of its own (a broker outage), with
+  :class:`~ctxcore.errors.WorkerLost` when the process running it died, and with any other
+  exception for another failure of the executor; ``submit`` itself raises
+  :class:`~ctxcore.errors.ExecutorUnavailable` while the executor cannot take work;
+* :meth:`Executor.share` makes a payload readable by the workers under a key
+  (:mod:`ctxcore.shared`), :meth:`Executor.ping` raises when the workers cannot be reached, and
+  :meth:`Executor.close` releases them.
+
+Retries, timeouts and progress are not an executor's business: :mod:`ctxcore.runner` does them,
+once, for every caller. Implementations here: :class:`InProcessExecutor` and
+:class:`ProcessPoolExecutor`; the Celery one lives with the service (``services/api/executors``),
+which picks one of the three from its settings in one factory.
 """
 
 from __future__ import annotations
@@ -10,40 +27,93 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import socket
+import tempfile
+import time
 import traceback
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent import futures
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from ctxcore.errors import ObjectiveError
+from ctxcore import shared
+from ctxcore.errors import ObjectiveError, WorkerLost
 from ctxcore.objectives.registry import normalize_result
 
 RunResult = dict[str, float]
 ObjectiveLike = Callable[[np.ndarray, np.ndarray, int], Any]
 
 
-def run_batch(objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-              seeds: Sequence[int]) -> list[RunResult]:
-    """Evaluate one batch: one normalized result per seed, in seed order.
+class Run(NamedTuple):
+    """The arguments of one run ``f(z, θ, seed)``."""
+
+    z: tuple[float, ...]
+    theta: tuple[float, ...]
+    seed: int
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Runs of one objective, executed together on one worker.
+
+    ``objective`` is an :class:`~ctxcore.objectives.registry.ObjectiveHandle` (a name and params:
+    what every executor can send) or, for the in-process and local-pool executors, any picklable
+    callable. The runs of a study's evaluation share ``z`` and ``θ`` (:meth:`repeat`); the runs of
+    a Table II block each have their own.
+    """
+
+    objective: ObjectiveLike
+    runs: tuple[Run, ...]
+
+    @classmethod
+    def repeat(cls, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
+               seeds: Sequence[int]) -> Batch:
+        """One run per seed at the same ``(z, θ)``."""
+        zt, tt = tuple(map(float, z)), tuple(map(float, theta))
+        return cls(objective, tuple(Run(zt, tt, int(s)) for s in seeds))
+
+    def __len__(self) -> int:
+        return len(self.runs)
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What a finished batch gives back: one result per run (batch order), who ran it, and the
+    seconds it took there."""
+
+    runs: list[RunResult]
+    worker: str
+    seconds: float
+
+
+def worker_label() -> str:
+    """``host/pid`` of this process: the label of the worker that ran a batch."""
+    return f"{socket.gethostname()}/{os.getpid()}"
+
+
+def run_batch(batch: Batch) -> BatchOutcome:
+    """Evaluate every run of ``batch`` in this process.
 
     Any exception of the objective becomes an :class:`ObjectiveError` carrying the seed and the
     original message, so executors report *which* run failed and why.
     """
-    z_arr, t_arr = np.asarray(z, float), np.asarray(theta, float)
+    t0 = time.perf_counter()
     out = []
-    for seed in seeds:
+    for run in batch.runs:
         try:
-            out.append(normalize_result(objective(z_arr, t_arr, int(seed))))
+            result = batch.objective(np.asarray(run.z, float), np.asarray(run.theta, float),
+                                     int(run.seed))
+            out.append(normalize_result(result))
         except ObjectiveError as exc:
-            raise ObjectiveError(f"seed {seed}: {exc}") from None
+            raise ObjectiveError(f"seed {run.seed}: {exc}") from None
         except Exception as exc:  # the user's code: report it, never crash the executor
             tb = traceback.format_exception_only(type(exc), exc)[-1].strip()
-            raise ObjectiveError(f"objective raised at seed {seed}: {tb}") from None
-    return out
+            raise ObjectiveError(f"objective raised at seed {run.seed}: {tb}") from None
+    return BatchOutcome(out, worker_label(), time.perf_counter() - t0)
 
 
 def split_batches(seeds: Sequence[int], batch_size: int) -> list[list[int]]:
@@ -80,44 +150,27 @@ def value_variance(summary: dict[str, dict[str, float]] | None, n_runs: int) -> 
 
 
 class Executor(ABC):
-    """Runs batches of seeds for one ``(z, θ)``, possibly in parallel.
+    """Runs batches, possibly in parallel (the contract is in the module docstring)."""
 
-    Guarantees: :meth:`evaluate` returns one result per seed in seed order whatever the order of
-    completion; an objective failure surfaces as :class:`ObjectiveError`.
-    """
-
-    #: How many batches can run at once (for progress display and sizing).
+    #: How many batches can run at once (for sizing the runner's window and progress).
     parallelism: int = 1
 
     @abstractmethod
-    def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-               seeds: Sequence[int]) -> futures.Future[list[RunResult]]:
-        """Start one batch; the future resolves to its results in seed order."""
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        """Start one batch; the future resolves to its outcome."""
 
-    def evaluate_batches(
-        self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-        batches: Sequence[Sequence[int]],
-    ) -> Iterator[tuple[int, list[RunResult]]]:
-        """Yield ``(batch_index, results)`` as batches complete."""
-        pending = {self.submit(objective, z, theta, b): i for i, b in enumerate(batches)}
-        try:
-            for fut in futures.as_completed(pending):
-                yield pending[fut], fut.result()
-        finally:
-            for fut in pending:
-                fut.cancel()
+    @abstractmethod
+    def share(self, payload: Any) -> str:
+        """Make ``payload`` (JSON-able) readable by this executor's workers; returns its key
+        for :func:`ctxcore.shared.load`."""
 
-    def evaluate(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-                 seeds: Sequence[int], batch_size: int) -> list[RunResult]:
-        """Every run of one evaluation, in seed order."""
-        batches = split_batches(seeds, batch_size)
-        results: list[list[RunResult] | None] = [None] * len(batches)
-        for i, res in self.evaluate_batches(objective, z, theta, batches):
-            results[i] = res
-        return [r for batch in results for r in batch]  # type: ignore[union-attr]
+    @abstractmethod
+    def ping(self) -> str:
+        """``"ok"`` or ``"local"`` when batches can run; raises when the workers are unreachable."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook, a no-op for executors without workers
-        """Release workers."""
+    @abstractmethod
+    def close(self) -> None:
+        """Release the workers; pending futures are cancelled."""
 
     def __enter__(self) -> Executor:
         return self
@@ -129,80 +182,129 @@ class Executor(ABC):
 class InProcessExecutor(Executor):
     """Runs every batch in the calling thread (tests, debugging, unpicklable objectives)."""
 
-    def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-               seeds: Sequence[int]) -> futures.Future[list[RunResult]]:
-        fut: futures.Future[list[RunResult]] = futures.Future()
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        fut: futures.Future[BatchOutcome] = futures.Future()
         try:
-            fut.set_result(run_batch(objective, z, theta, seeds))
+            fut.set_result(run_batch(batch))
         except ObjectiveError as exc:
             fut.set_exception(exc)
         return fut
 
+    def share(self, payload: Any) -> str:
+        return shared.put(payload)
 
-def _ignore_sigint() -> None:
+    def ping(self) -> str:
+        return "local"
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def _no_objective(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
+    """The objective of the empty batches that start a pool's processes (never called)."""
+    raise AssertionError("an empty batch has no runs")
+
+
+def _init_pool_worker(shared_dir: str) -> None:
     """Pool workers ignore Ctrl-C: the terminal sends SIGINT to the whole process group, and
     only the parent should react (stop submitting, keep what is stored); a child killed by it
-    would print a traceback and break the pool. The parent's shutdown still ends the children."""
+    would print a traceback and break the pool. The parent's shutdown still ends the children.
+    They read shared payloads from the pool's directory."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    shared.add_loader(shared.DirectoryStore(shared_dir))
 
 
 class ProcessPoolExecutor(Executor):
     """A local pool of worker processes (the embedded default).
 
     Workers start with ``spawn`` (a forked torch process can deadlock in its thread pools) and
-    build each objective once (see :class:`~ctxcore.objectives.registry.ObjectiveHandle`).
+    build each objective once (see :class:`~ctxcore.objectives.registry.ObjectiveHandle`). A
+    batch lost with a dead worker fails with :class:`~ctxcore.errors.WorkerLost` and the pool
+    is replaced, so the runner's resubmission lands on live processes.
     """
 
     def __init__(self, workers: int | None = None) -> None:
         self.parallelism = max(1, workers or os.cpu_count() or 1)
+        self._shared_dir = tempfile.TemporaryDirectory(prefix="ctx-shared-")
+        self._store = shared.DirectoryStore(self._shared_dir.name)
+        self._closed = False
         self._pool = self._new_pool()
+        self._start_processes()
+
+    def _start_processes(self) -> None:
+        """Start every pool process now, with SIGINT ignored (an ignored signal stays ignored
+        in the spawned interpreter until its initializer runs), so that a Ctrl-C on the
+        terminal reaches only the parent: a child killed by it would break the pool."""
+        import threading
+
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            empty = Batch(_no_objective, ())
+            futures.wait([self._pool.submit(run_batch, empty) for _ in range(self.parallelism)])
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
 
     def _new_pool(self) -> futures.ProcessPoolExecutor:
         return futures.ProcessPoolExecutor(max_workers=self.parallelism,
                                            mp_context=mp.get_context("spawn"),
-                                           initializer=_ignore_sigint)
+                                           initializer=_init_pool_worker,
+                                           initargs=(self._shared_dir.name,))
 
-    def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-               seeds: Sequence[int]) -> futures.Future[list[RunResult]]:
-        args = (objective, list(map(float, z)), list(map(float, theta)), list(map(int, seeds)))
-        try:
-            return self._pool.submit(run_batch, *args)
-        except BrokenProcessPool:
-            # A worker died (killed, out of memory): start a fresh pool; the batch is retried.
-            self._pool.shutdown(wait=False, cancel_futures=True)
+    def _replace_pool(self, broken: futures.ProcessPoolExecutor) -> None:
+        if self._pool is broken and not self._closed:
+            broken.shutdown(wait=False, cancel_futures=True)
             self._pool = self._new_pool()
-            return self._pool.submit(run_batch, *args)
 
-    def evaluate_batches(
-        self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-        batches: Sequence[Sequence[int]], attempts: int = 3,
-    ) -> Iterator[tuple[int, list[RunResult]]]:
-        """As :meth:`Executor.evaluate_batches`; a batch lost with a dead worker is resubmitted
-        (up to ``attempts`` times) on a fresh pool."""
-        pending = {self.submit(objective, z, theta, b): (i, 1) for i, b in enumerate(batches)}
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        pool = self._pool
         try:
-            while pending:
-                done, _ = futures.wait(pending, return_when=futures.FIRST_COMPLETED)
-                for fut in done:
-                    i, attempt = pending.pop(fut)
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
-                        if attempt >= attempts:
-                            raise
-                        pending[self.submit(objective, z, theta, batches[i])] = (i, attempt + 1)
-                        continue
-                    yield i, result
-        finally:
-            for fut in pending:
-                fut.cancel()
+            inner = pool.submit(run_batch, batch)
+        except BrokenProcessPool:
+            # A worker died (killed, out of memory) before this submit: start a fresh pool.
+            self._replace_pool(pool)
+            pool = self._pool
+            inner = pool.submit(run_batch, batch)
+        outer: futures.Future[BatchOutcome] = futures.Future()
+        # Running from the moment the pool takes it (its call queue), as the pool's own future
+        # says: the pool cannot tell when a child starts a batch.
+        outer.set_running_or_notify_cancel()
+
+        def relay(f: futures.Future[BatchOutcome]) -> None:
+            exc = None if f.cancelled() else f.exception()
+            if f.cancelled() or isinstance(exc, BrokenProcessPool):
+                self._replace_pool(pool)
+                outer.set_exception(WorkerLost(f"a worker process of the local pool died: {exc}"
+                                               if exc else "the local pool was shut down"))
+            elif exc is not None:
+                outer.set_exception(exc)
+            else:
+                outer.set_result(f.result())
+
+        inner.add_done_callback(relay)
+        return outer
+
+    def share(self, payload: Any) -> str:
+        shared.put(payload)  # the in-process objective of the same key reads it too
+        return self._store.write(payload)
+
+    def ping(self) -> str:
+        return "local"
 
     def close(self) -> None:
+        self._closed = True
         self._pool.shutdown(wait=True, cancel_futures=True)
+        self._shared_dir.cleanup()
 
 
-def make_executor(workers: int | None) -> Executor:
+def make_local_executor(workers: int | None) -> Executor:
     """The local executor for ``workers`` processes: in-process for 0, a pool otherwise."""
     if workers == 0:
         return InProcessExecutor()
     return ProcessPoolExecutor(workers)
+
+
+def results_of(outcomes: Mapping[int, BatchOutcome]) -> list[RunResult]:
+    """Every run of an evaluation in seed order, from its outcomes by batch index."""
+    return [r for i in sorted(outcomes) for r in outcomes[i].runs]

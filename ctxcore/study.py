@@ -8,19 +8,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ctxcore.driver import Request, Solution, StudyDriver
-from ctxcore.errors import ObjectiveError, StudyStateError
+from ctxcore.errors import StudyStateError
 from ctxcore.executors import (
+    Batch,
     Executor,
     InProcessExecutor,
     ObjectiveLike,
     RunResult,
     aggregate,
+    results_of,
+    split_batches,
     summarize_runs,
     value_variance,
 )
 from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
+from ctxcore.runner import BatchRunner, Job, MemorySink, RunFailed
 from ctxcore.spec import StudySpec
 
 
@@ -79,20 +83,27 @@ def resolve_objective(spec: StudySpec, objective: ObjectiveLike | None) -> Objec
     return ObjectiveHandle(spec.objective.name, spec.objective.params)
 
 
-def evaluate_request(executor: Executor, objective: ObjectiveLike, request: Request,
+def evaluate_request(runner: BatchRunner, objective: ObjectiveLike, request: Request,
                      batch_size: int) -> Evaluation:
-    """Run every seed of one request; an objective failure gives a ``failed`` evaluation."""
+    """Run every seed of one request in batches of ``batch_size`` under the runner's failure
+    rule (:mod:`ctxcore.runner`); a batch that fails on every attempt gives a ``failed``
+    evaluation with the reason."""
     t0 = time.perf_counter()
+    jobs = [Job(i, Batch.repeat(objective, request.z, request.theta, seeds))
+            for i, seeds in enumerate(split_batches(request.seeds, batch_size))]
+    sink: MemorySink[int] = MemorySink()
     try:
-        runs = executor.evaluate(objective, request.z, request.theta, request.seeds, batch_size)
-    except ObjectiveError as exc:
+        runner.run(jobs, sink)
+    except RunFailed as exc:
         return Evaluation(request, None, [], "failed", str(exc), time.perf_counter() - t0)
+    runs = results_of(sink.outcomes)
     return Evaluation(request, aggregate(runs), runs, "done", None, time.perf_counter() - t0)
 
 
 def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
               executor: Executor | None = None, progress: ProgressFn | None = None,
-              study_id: str | None = None) -> StudyResult:
+              study_id: str | None = None, attempts: int = 3,
+              batch_timeout: float | None = None) -> StudyResult:
     """Run a whole study (paper Alg. 2 with Alg. 1 inside) and return its policy.
 
     Args:
@@ -100,8 +111,11 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         objective: ``f(z, theta, seed) -> float | Mapping``; ``None`` uses ``spec.objective``.
         executor: where runs happen; ``None`` runs them in this process.
         progress: called after every evaluation with the driver and the evaluation.
+        attempts, batch_timeout: the batch runner's failure rule (:mod:`ctxcore.runner`), as in
+            the service: a batch whose objective raises or returns NaN/inf, or runs longer than
+            ``batch_timeout`` seconds, is run again, up to ``attempts`` times in all.
 
-    An evaluation whose objective raises, or returns NaN/inf, is recorded as ``failed`` with the
+    An evaluation with a batch that failed on every attempt is recorded as ``failed`` with the
     reason and its point is skipped (nothing enters the surrogate); the study goes on.
 
     Example:
@@ -109,12 +123,13 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         >>> result.policy.predict([5.0, 0.0]).mean                              # doctest: +SKIP
     """
     fn = resolve_objective(spec, objective)
-    executor = executor or InProcessExecutor()
+    runner = BatchRunner(executor or InProcessExecutor(), attempts=attempts,
+                         timeout=batch_timeout)
     driver = StudyDriver(spec, study_id=study_id)
     evaluations: list[Evaluation] = []
     t0 = time.perf_counter()
     while (req := driver.ask()) is not None:
-        ev = evaluate_request(executor, fn, req, spec.objective.batch_size)
+        ev = evaluate_request(runner, fn, req, spec.objective.batch_size)
         summary = summarize_runs(ev.runs) if ev.runs else None  # once: variance and outcomes
         driver.tell(req, ev.value, value_variance(summary, len(ev.runs)), summary)
         evaluations.append(ev)

@@ -10,15 +10,11 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-from concurrent import futures
 from pathlib import Path
-from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
-from ctxcore.executors import Executor, ProcessPoolExecutor
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
 from ctxcore.progress import follow
@@ -30,23 +26,6 @@ from services.api.settings import Settings
 
 class RunConflict(Exception):
     """The output directory holds another study, or one that cannot resume."""
-
-
-def _warm_pool(executor: Executor) -> None:
-    """Start every pool process now, with SIGINT ignored, so Ctrl-C reaches only this process
-    (a pool child killed by the terminal's SIGINT would break the pool)."""
-    if not isinstance(executor, ProcessPoolExecutor):
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        futs = [executor.submit(_noop, [], [], []) for _ in range(executor.parallelism)]
-        futures.wait(futs)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _noop(z: Any, theta: Any, seed: int) -> float:  # never called: the warm-up batches are empty
-    return 0.0
 
 
 class EmbeddedRun:
@@ -84,10 +63,8 @@ class EmbeddedRun:
             if row.status != "completed":
                 self.console.print(f"resuming study {row.id} ({row.evaluations_done} "
                                    "evaluations stored)")
-                _warm_pool(self.engine.orchestrator.executor)
                 self.engine.orchestrator.drive(row.id)
             return row.id
-        _warm_pool(self.engine.orchestrator.executor)
         return service.create(self.spec).id
 
     def run(self) -> int:

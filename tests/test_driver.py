@@ -9,8 +9,16 @@ import ctxcore
 from ctxcore import StudyDriver, StudySpec
 from ctxcore.driver import Observation
 from ctxcore.errors import StudyStateError
-from ctxcore.executors import InProcessExecutor, ProcessPoolExecutor, aggregate, split_batches
+from ctxcore.executors import (
+    Batch,
+    InProcessExecutor,
+    ProcessPoolExecutor,
+    aggregate,
+    results_of,
+    split_batches,
+)
 from ctxcore.objectives import get
+from ctxcore.runner import BatchRunner, Job, MemorySink
 
 
 def spec_1d(**over) -> StudySpec:
@@ -232,9 +240,17 @@ def test_process_pool_survives_a_dead_worker():
     flag.unlink(missing_ok=True)
     try:
         with ProcessPoolExecutor(1) as pool:
-            runs = pool.evaluate(_killing_objective, [0.5], [1.0], [1, 2, 3], batch_size=1)
-            assert [r["value"] for r in runs] == [0.25, 0.25, 0.25]
+            sink: MemorySink[int] = MemorySink()
+            jobs = [Job(i, Batch.repeat(_killing_objective, [0.5], [1.0], [s]))
+                    for i, s in enumerate([1, 2, 3])]
+            BatchRunner(pool).run(jobs, sink)
+            assert [r["value"] for r in results_of(sink.outcomes)] == [0.25, 0.25, 0.25]
             assert flag.exists()  # a worker really died
+            # the batch that ran first killed its worker; it and the batches queued with it in
+            # the broken pool counted one failed attempt each, and ran again on a fresh pool
+            assert (0, 1) in [(k, a) for k, a, _ in sink.failures]
+            assert all(a == 1 and "worker process of the local pool died" in why
+                       for _, a, why in sink.failures)
     finally:
         flag.unlink(missing_ok=True)
 

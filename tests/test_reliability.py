@@ -45,6 +45,7 @@ from service_fixtures import (  # noqa: F401
 from sqlalchemy import func, select
 
 import ctxcore
+from ctxcore.executors import Batch
 from ctxcore.policy import Policy
 from services.api.db import Database
 from services.api.main import create_app
@@ -444,18 +445,19 @@ def test_duplicate_delivery_changes_nothing(pg_url: str, broker: str,  # noqa: F
                                            [[7], [8]])
         handle = ctxcore.objectives.get(f"{MODULE}:slow")
         # the same task sent twice by hand: both deliveries run, the second store is a no-op
-        first = executor.submit(handle, [0.3], [1.1], [7]).result(60)
-        second = executor.submit(handle, [0.3], [1.1], [7]).result(60)
-        assert list(first) == list(second)
-        assert store.store_batch_result(study.id, eval_id, 0, list(first), first.worker, 0.1, 0)
-        assert not store.store_batch_result(study.id, eval_id, 0, list(second), "other", 0.2, 0)
+        batch = Batch.repeat(handle, [0.3], [1.1], [7])
+        first = executor.submit(batch).result(60)
+        second = executor.submit(batch).result(60)
+        assert first.runs == second.runs
+        assert store.store_batch_result(study.id, eval_id, 0, first.runs, first.worker, 0.1, 0)
+        assert not store.store_batch_result(study.id, eval_id, 0, second.runs, "other", 0.2, 0)
         # even a different payload for a stored key is ignored
         assert not store.store_batch_result(study.id, eval_id, 0, [{"value": 99.0}], "x", 0.3, 0)
         runs = store.runs(eval_id)
-        assert [(r.run_index, r.seed, r.value) for r in runs] == [(0, 7, first[0]["value"])]
+        assert [(r.run_index, r.seed, r.value) for r in runs] == [(0, 7, first.runs[0]["value"])]
         assert store.get_study(study.id).simulations_done == 1
         b0 = store.batches(eval_id)[0]
-        assert (b0.worker, b0.results) == (first.worker, list(first))
+        assert (b0.worker, b0.results) == (first.worker, first.runs)
         # the tell is once too
         outcome = EvaluationOutcome(value=1.0, status="done", error=None, metrics=None,
                                     workers=[], checkpoint={}, next_position=(0, 1),

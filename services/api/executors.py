@@ -1,216 +1,299 @@
 """The executor factory and the Celery executor (ctxcore's ``Executor`` over a broker).
 
-The executor is picked once, at start-up, from the settings: no broker URL runs batches in
-ctxcore's local ``ProcessPoolExecutor``; a broker URL sends them to Celery workers. The API sends
-the task ``ctx.evaluate_batch`` by name and imports no worker code.
+:func:`build_executor` is the one place that picks an executor, from the settings: a broker URL
+sends batches to Celery workers (``ctx worker``), otherwise they run in ctxcore's local process
+pool (``workers`` processes; 0 runs them in the calling thread). The API, ``ctx run`` and
+``ctx evaluate`` all call it. The client sends the task ``ctx.run_batch`` by name and imports no
+worker code.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import queue
 import threading
-from collections.abc import Sequence
+import time
+import uuid
 from concurrent import futures
 from typing import Any
 
-from celery.states import READY_STATES
-
-from ctxcore.errors import ObjectiveError
-from ctxcore.executors import Executor, ObjectiveLike, RunResult, make_executor
+from ctxcore import shared
+from ctxcore.errors import BatchLost, ExecutorUnavailable, ObjectiveError
+from ctxcore.executors import (
+    Batch,
+    BatchOutcome,
+    Executor,
+    InProcessExecutor,
+    make_local_executor,
+)
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.api.settings import Settings
 
 log = logging.getLogger("ctx.executors")
 
-TASK_NAME = "ctx.evaluate_batch"
+TASK_NAME = "ctx.run_batch"
+#: Redis key prefix of payloads shared with the workers (``Executor.share``).
+SHARED_PREFIX = "ctx-shared-"
+#: Seconds a shared payload stays in Redis (longer than any evaluation; re-shared on each start).
+SHARED_TTL = 7 * 24 * 3600
 
 
-class BatchLost(RuntimeError):
-    """The executor lost a batch through no fault of the batch (the broker went away while it
-    was queued or running). The orchestrator resubmits it without counting an attempt."""
-
-
-class ExecutorUnavailable(RuntimeError):
-    """The executor cannot take work right now (the broker is unreachable); try again later."""
-
-
-#: Errors of kombu / redis-py / the socket layer that mean "the broker is not reachable".
 def _is_connection_error(exc: BaseException) -> bool:
+    """Errors of kombu / redis-py / the socket layer that mean "the broker is not reachable"."""
     from kombu.exceptions import OperationalError
+    from redis.exceptions import ConnectionError as RedisConnectionError
+    from redis.exceptions import TimeoutError as RedisTimeoutError
 
-    try:
-        from redis.exceptions import ConnectionError as RedisConnectionError
-        from redis.exceptions import TimeoutError as RedisTimeoutError
-    except ImportError:  # pragma: no cover - redis is a dependency
-        RedisConnectionError = RedisTimeoutError = OSError  # noqa: N806
     return isinstance(exc, OperationalError | RedisConnectionError | RedisTimeoutError
                       | ConnectionError | OSError)
 
 
-class BatchResult(list):  # type: ignore[type-arg]
-    """A batch's runs (a list of result dicts, seed order) with the worker that ran them."""
-
-    def __init__(self, runs: Sequence[RunResult], worker: str | None = None,
-                 seconds: float | None = None) -> None:
-        super().__init__(runs)
-        self.worker = worker
-        self.seconds = seconds
+def encode_batch(batch: Batch) -> list[Any]:
+    """The task's arguments: ``[name, params, [[z, θ, seed], ...]]`` (JSON)."""
+    objective = batch.objective
+    if not isinstance(objective, ObjectiveHandle):
+        raise TypeError("the Celery executor sends objectives by name: pass an "
+                        "ObjectiveHandle (registered name or 'package.module:callable')")
+    return [objective.name, dict(objective.params),
+            [[list(r.z), list(r.theta), int(r.seed)] for r in batch.runs]]
 
 
 class CeleryExecutor(Executor):
-    """Runs batches as Celery tasks; ``submit`` returns a future resolved from the AsyncResult.
+    """Runs batches as Celery tasks; ``submit`` returns a future resolved from the result backend.
 
-    One poller thread watches the pending results (the Redis result backend); a cancelled
-    future revokes its task. A task reports an objective failure as ``{"error": ...}``, which
-    resolves the future with :class:`ObjectiveError`; a task that failed otherwise (a lost
-    worker) resolves it with a ``RuntimeError`` so the orchestrator retries the batch.
+    Results are awaited through the Redis result backend, not by polling task states: the
+    backend stores each state change under ``celery-task-meta-ID`` and publishes it on a channel
+    of that name, and one waiter thread listens on the channels of the pending tasks (a GET right
+    after each subscription, and one MGET of every pending key a second, catch a result
+    published before its subscription or during a reconnection). Celery's own result consumer
+    waits on one result set from the calling thread, so it cannot serve futures that come and go;
+    this thread is the part it lacks.
+
+    A task reports an objective failure as ``{"error": ...}`` (the future fails with
+    :class:`ObjectiveError`); a task that failed otherwise (a killed worker child, a time limit)
+    fails it with ``RuntimeError`` (a counted attempt). While the backend is unreachable the
+    pending tasks are remembered; once it answers again those whose result is not there fail
+    with :class:`BatchLost` (resubmitted without counting). A cancelled future revokes its task.
     """
 
     def __init__(self, broker_url: str, backend_url: str | None = None, *,
-                 parallelism: int = 1, poll_interval: float = 0.02,
-                 time_limit: float | None = None, time_limit_grace: float = 5.0) -> None:
+                 parallelism: int = 1, time_limit: float | None = None,
+                 time_limit_grace: float = 5.0) -> None:
         from celery import Celery
+        from celery.backends.redis import RedisBackend
 
         self.app = Celery("ctx-client", broker=broker_url, backend=backend_url or broker_url)
         self.app.conf.update(task_serializer="json", result_serializer="json",
                              accept_content=["json"], broker_connection_retry_on_startup=True,
                              broker_connection_timeout=5)
+        self.backend = self.app.backend
+        if not isinstance(self.backend, RedisBackend):
+            raise ValueError(f"the result backend must be Redis (CTX_RESULT_BACKEND=redis://...), "
+                             f"got {type(self.backend).__name__}")
         self.parallelism = parallelism
-        self._poll_interval = poll_interval
         #: Per-task limits sent with each task: ``soft_time_limit`` raises in the task (the
         #: batch fails with "SoftTimeLimitExceeded"), ``time_limit`` kills the worker child.
         self._limits: dict[str, float] = {}
         if time_limit is not None:
             self._limits = {"soft_time_limit": time_limit,
                             "time_limit": time_limit + max(1.0, time_limit_grace)}
-        #: Task ids pending while the broker/backend was unreachable; failed with BatchLost
-        #: once it answers again (a broker restarted without persistence lost their messages).
-        self._outage: set[str] = set()
-        self._pending: dict[str, tuple[Any, futures.Future[list[RunResult]]]] = {}
+        self._pending: dict[str, futures.Future[BatchOutcome]] = {}
         self._lock = threading.Lock()
+        self._requests: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
         self._closed = threading.Event()
-        self._poller: threading.Thread | None = None
+        self._waiter: threading.Thread | None = None
+        self.sent_bytes: list[int] = []  #: JSON size of each task's arguments (for benches)
 
-    def submit(self, objective: ObjectiveLike, z: Sequence[float], theta: Sequence[float],
-               seeds: Sequence[int]) -> futures.Future[list[RunResult]]:
-        if not isinstance(objective, ObjectiveHandle):
-            raise TypeError("the Celery executor sends objectives by name: pass an "
-                            "ObjectiveHandle (registered name or 'package.module:callable')")
+    # -- the contract ------------------------------------------------------------------------
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        args = encode_batch(batch)
+        task_id = str(uuid.uuid4())
+        fut: futures.Future[BatchOutcome] = futures.Future()
+        with self._lock:
+            self._pending[task_id] = fut
+            if self._waiter is None:
+                self._waiter = threading.Thread(target=self._wait, name="ctx-celery-waiter",
+                                                daemon=True)
+                self._waiter.start()
+        self._requests.put(("subscribe", task_id))
         try:
-            result = self.app.send_task(TASK_NAME, args=[
-                objective.name, dict(objective.params), [float(v) for v in z],
-                [float(v) for v in theta], [int(s) for s in seeds]], **self._limits)
+            self.app.send_task(TASK_NAME, args=args, task_id=task_id, **self._limits)
         except Exception as exc:
+            with self._lock:
+                self._pending.pop(task_id, None)
+            self._requests.put(("unsubscribe", task_id))
             if _is_connection_error(exc):
                 raise ExecutorUnavailable(f"broker unreachable: {type(exc).__name__}: {exc}") \
                     from None
             raise
-        fut: futures.Future[list[RunResult]] = futures.Future()
-        with self._lock:
-            self._pending[result.id] = (result, fut)
-            if self._poller is None:
-                self._poller = threading.Thread(target=self._poll, name="ctx-celery-poller",
-                                                daemon=True)
-                self._poller.start()
+        self.sent_bytes.append(len(json.dumps(args)))
+        fut.add_done_callback(lambda f, t=task_id: f.cancelled() and self._requests.put(
+            ("revoke", t)))
         return fut
 
-    def _poll(self) -> None:
-        while not self._closed.wait(self._poll_interval):
-            with self._lock:
-                items = list(self._pending.items())
-            reachable = True
-            for task_id, (result, fut) in items:
-                try:
-                    if fut.cancelled():
-                        result.revoke()
-                    else:
-                        state = result.state
-                        if state == "STARTED" and not fut.running() and not fut.done():
-                            if not fut.set_running_or_notify_cancel():
-                                continue  # cancelled meanwhile: revoked on the next poll
-                        if state not in READY_STATES:
-                            continue
-                        self._resolve(result, fut)
-                except Exception as exc:  # noqa: BLE001 - backend hiccup
-                    if _is_connection_error(exc):
-                        # The broker/backend is down: keep waiting; once it answers again the
-                        # batches pending during the outage are reported lost (resubmitted).
-                        reachable = False
-                        with self._lock:
-                            self._outage.update(t for t, _ in items)
-                        log.warning("result backend unreachable: %s", exc)
-                        break
-                    if not fut.done():
-                        fut.set_exception(RuntimeError(f"result of task {task_id}: {exc}"))
-                with self._lock:
-                    self._pending.pop(task_id, None)
-            if reachable and self._outage:
-                self._fail_outage()
-            if not reachable:
-                self._closed.wait(0.5)
+    def share(self, payload: Any) -> str:
+        key, text = shared.encode(payload)
+        try:
+            self.backend.client.set(SHARED_PREFIX + key, text, ex=SHARED_TTL)
+        except Exception as exc:
+            if _is_connection_error(exc):
+                raise ExecutorUnavailable(f"result backend unreachable: {exc}") from None
+            raise
+        return key
 
-    def _fail_outage(self) -> None:
-        """The backend answers again: report every batch pending during the outage as lost
-        (its message or result may be gone); a result that did arrive is kept by the store's
-        idempotence, so a resubmission never counts twice."""
-        with self._lock:
-            lost = [(t, self._pending.pop(t)) for t in list(self._outage) if t in self._pending]
-            self._outage.clear()
-        for task_id, (_result, fut) in lost:
-            if not fut.done():
-                fut.set_exception(BatchLost(f"task {task_id} was pending while the broker was "
-                                            "unreachable"))
-
-    @staticmethod
-    def _resolve(result: Any, fut: futures.Future[list[RunResult]]) -> None:
-        if fut.done():
-            return
-        if result.successful():
-            payload = result.result
-            if "error" in payload:
-                fut.set_exception(ObjectiveError(payload["error"]))
-            else:
-                fut.set_result(BatchResult(payload["runs"], payload.get("worker"),
-                                           payload.get("seconds")))
-        else:
-            fut.set_exception(RuntimeError(f"task {result.id} {result.state}: {result.result!r}"))
-        result.forget()
-
-    def ping(self) -> None:
-        """Raise if the broker cannot be reached."""
+    def ping(self) -> str:
+        """``"ok"``, or raise if the broker cannot be reached."""
         with self.app.connection_for_write() as conn:
             conn.ensure_connection(max_retries=1, timeout=2)
+        return "ok"
 
     def close(self) -> None:
         self._closed.set()
         with self._lock:
-            pending = list(self._pending.values())
+            pending = list(self._pending.items())
             self._pending.clear()
-        for result, fut in pending:
+        for task_id, fut in pending:
             fut.cancel()
             try:
-                result.revoke()
+                self.app.control.revoke(task_id)
             except Exception:  # noqa: BLE001 - best effort at shutdown
-                log.debug("could not revoke %s", result.id)
+                log.debug("could not revoke %s", task_id)
+        if self._waiter is not None:
+            self._waiter.join(5)
+
+    # -- the waiter thread -------------------------------------------------------------------
+    def _key(self, task_id: str) -> bytes:
+        return bytes(self.backend.get_key_for_task(task_id))
+
+    def _wait(self) -> None:
+        pubsub = None
+        outage: set[str] = set()
+        last_sweep = time.monotonic()
+        while not self._closed.is_set():
+            try:
+                if pubsub is None:
+                    pubsub = self.backend.client.pubsub(ignore_subscribe_messages=True)
+                    with self._lock:
+                        ids = list(self._pending)
+                    for task_id in ids:
+                        pubsub.subscribe(self._key(task_id))
+                    self._sweep(ids)
+                    if outage:  # back after an outage: what has no result now is lost
+                        self._fail_lost(outage)
+                        outage.clear()
+                self._serve_requests(pubsub)
+                msg = pubsub.get_message(timeout=0.05)
+                while msg is not None:
+                    if msg.get("type") == "message":
+                        task_id = msg["channel"].decode().removeprefix("celery-task-meta-")
+                        self._handle(task_id, msg["data"], pubsub)
+                    msg = pubsub.get_message(timeout=0)
+                if time.monotonic() - last_sweep > 1.0:
+                    last_sweep = time.monotonic()
+                    with self._lock:
+                        ids = list(self._pending)
+                    self._sweep(ids, pubsub)
+            except Exception as exc:  # noqa: BLE001 - the waiter must outlive any hiccup
+                if not _is_connection_error(exc):
+                    log.exception("result waiter step failed")
+                else:
+                    log.warning("result backend unreachable: %s", exc)
+                    with self._lock:
+                        outage.update(self._pending)
+                try:
+                    if pubsub is not None:
+                        pubsub.close()
+                except Exception:  # noqa: BLE001
+                    pass
+                pubsub = None
+                self._closed.wait(0.5)
+        if pubsub is not None:
+            pubsub.close()
+
+    def _serve_requests(self, pubsub: Any) -> None:
+        while True:
+            try:
+                action, task_id = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if action == "subscribe":
+                pubsub.subscribe(self._key(task_id))
+                data = self.backend.client.get(self._key(task_id))  # published before subscribe
+                if data is not None:
+                    self._handle(task_id, data, pubsub)
+            elif action == "unsubscribe":
+                pubsub.unsubscribe(self._key(task_id))
+            elif action == "revoke":
+                pubsub.unsubscribe(self._key(task_id))
+                with self._lock:
+                    self._pending.pop(task_id, None)
+                self.app.control.revoke(task_id)
+
+    def _sweep(self, ids: list[str], pubsub: Any = None) -> None:
+        """One MGET of every pending task's key: results whose message was missed."""
+        if not ids:
+            return
+        for task_id, data in zip(ids, self.backend.client.mget([self._key(t) for t in ids]),
+                                 strict=True):
+            if data is not None:
+                self._handle(task_id, data, pubsub)
+
+    def _fail_lost(self, ids: set[str]) -> None:
+        with self._lock:
+            lost = [(t, self._pending.pop(t)) for t in ids if t in self._pending]
+        for task_id, fut in lost:
+            if not fut.done():
+                fut.set_exception(BatchLost(f"task {task_id} was pending while the result "
+                                            "backend was unreachable"))
+
+    def _handle(self, task_id: str, data: bytes, pubsub: Any) -> None:
+        meta = self.backend.decode_result(data)
+        state = meta.get("status")
+        with self._lock:
+            fut = self._pending.get(task_id)
+        if fut is None:
+            return
+        if state == "STARTED":
+            if not fut.running() and not fut.done():
+                fut.set_running_or_notify_cancel()
+            return
+        if state not in ("SUCCESS", "FAILURE", "REVOKED"):
+            return
+        with self._lock:
+            self._pending.pop(task_id, None)
+        if pubsub is not None:
+            pubsub.unsubscribe(self._key(task_id))
+        self.backend.client.delete(self._key(task_id))  # forget: results are read once
+        if fut.done():
+            return
+        payload = meta.get("result")
+        if state == "SUCCESS" and isinstance(payload, dict) and "error" in payload:
+            fut.set_exception(ObjectiveError(payload["error"]))
+        elif state == "SUCCESS" and isinstance(payload, dict):
+            fut.set_result(BatchOutcome(payload["runs"], str(payload.get("worker") or "celery"),
+                                        float(payload.get("seconds") or 0.0)))
+        else:
+            fut.set_exception(RuntimeError(f"task {task_id} {state}: {payload!r}"))
 
 
 def build_executor(settings: Settings) -> Executor:
-    """The one place that picks the executor: Celery with a broker URL, else the local pool."""
+    """The one place that picks the executor: none for a serving-only replica (it runs no
+    batches: an in-process executor that is never given one), Celery with a broker URL, else
+    the local pool (in-process for ``workers = 0``)."""
+    if not settings.orchestrate:
+        return InProcessExecutor()
     if settings.broker_url:
         return CeleryExecutor(settings.broker_url, settings.result_backend,
                               parallelism=max(1, settings.workers),
                               time_limit=settings.batch_timeout,
                               time_limit_grace=settings.batch_timeout_grace)
-    return make_executor(settings.workers)
+    return make_local_executor(settings.workers)
 
 
 def broker_status(executor: Executor) -> str:
     """``ok``, ``local`` (no broker configured) or the error reaching the broker."""
-    ping = getattr(executor, "ping", None)
-    if ping is None:
-        return "local"
     try:
-        ping()
+        return executor.ping()
     except Exception as exc:  # noqa: BLE001 - reported, not raised
         return f"error: {type(exc).__name__}: {exc}"
-    return "ok"

@@ -12,7 +12,6 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from ctxcore.executors import InProcessExecutor
 from services.api.db import Database, upgrade
 from services.api.deps import AppContext
 from services.api.errors import FieldInvalid, Invalid, ServiceError
@@ -62,8 +61,7 @@ def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | Non
         upgrade(settings.database_url)
     db = Database(settings.database_url)
     store = Store(db)
-    # A serving-only replica runs no batches: no pool processes, no broker connection.
-    executor = build_executor(settings) if settings.orchestrate else InProcessExecutor()
+    executor = build_executor(settings)
     orchestrator = Orchestrator(store, executor, lease_ttl=settings.lease_ttl,
                                 batch_attempts=settings.batch_attempts,
                                 batch_timeout=(None if settings.batch_timeout is None else

@@ -25,15 +25,14 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from concurrent import futures
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from ctxcore.driver import Request, StudyDriver
-from ctxcore.errors import CtxError, ObjectiveError
+from ctxcore.errors import CtxError
 from ctxcore.executors import (
+    Batch,
+    BatchOutcome,
     Executor,
     aggregate,
     split_batches,
@@ -42,8 +41,8 @@ from ctxcore.executors import (
 )
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
+from ctxcore.runner import BatchRunner, Job, RunFailed
 from ctxcore.spec import StudySpec
-from services.api.executors import BatchLost, ExecutorUnavailable
 from services.api.models import ACTIVE_STATUSES
 from services.api.store import EvaluationOutcome, Store
 
@@ -85,6 +84,17 @@ def owner_is_dead(owner: str | None) -> bool:
     return False
 
 
+def restore_driver(store: Store, study_id: str, spec: StudySpec) -> StudyDriver:
+    """The study's driver rebuilt from SQL: the told evaluations plus the checkpoint stored with
+    the last one (``StudyDriver.restore``: nothing is refitted); a fresh driver before the first.
+    The one rebuild, for the runner that resumes a study and for every reader of its surrogate."""
+    obs, checkpoint = store.told_observations(study_id)
+    if not obs:
+        return StudyDriver(spec, study_id=study_id)
+    with _MODEL_LOCK:
+        return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
+
+
 class StudyRunner(threading.Thread):
     """Drives one study in a background thread (see the module docstring)."""
 
@@ -95,6 +105,21 @@ class StudyRunner(threading.Thread):
         self.study_id = study_id
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
+        self._cancel_checked = 0.0
+        self.batch_runner = BatchRunner(orchestrator.executor,
+                                        attempts=orchestrator.batch_attempts,
+                                        timeout=orchestrator.batch_timeout,
+                                        should_stop=self._should_stop)
+
+    def _should_stop(self) -> bool:
+        """Told to stop, or (checked in the store at most once a second) cancelled."""
+        if self.stop_event.is_set():
+            return True
+        now = time.monotonic()
+        if now - self._cancel_checked > 1.0:
+            self._cancel_checked = now
+            return self.store.status_of(self.study_id) == "cancelled"
+        return False
 
     def interrupt(self, reason: str) -> None:
         """Stop as soon as possible (also while waiting on batches)."""
@@ -159,11 +184,7 @@ class StudyRunner(threading.Thread):
                 return
 
     def _restore(self, spec: StudySpec) -> StudyDriver:
-        obs, checkpoint = self.store.told_observations(self.study_id)
-        if not obs:
-            return StudyDriver(spec, study_id=self.study_id)
-        with _MODEL_LOCK:
-            return StudyDriver.restore(spec, obs, checkpoint, study_id=self.study_id)
+        return restore_driver(self.store, self.study_id, spec)
 
     @staticmethod
     def _best(spec: StudySpec, driver: StudyDriver) -> float | None:
@@ -184,9 +205,18 @@ class StudyRunner(threading.Thread):
         results: dict[int, list[dict[str, float]]] = {
             i: list(r.results or []) for i, r in rows.items() if r.status == "done"}
         workers = {r.worker for r in rows.values() if r.status == "done" and r.worker}
-        error = self._run_batches(objective, req, batches, eval_id, results, workers)
-        if error is _INTERRUPTED:
-            return False, best
+        offsets = np.cumsum([0] + [len(b) for b in batches]).tolist()
+        jobs = [Job(i, Batch.repeat(objective, req.z, req.theta, b))
+                for i, b in enumerate(batches) if i not in results]
+        error = None
+        try:
+            report = self.batch_runner.run(jobs, _StoreSink(self, eval_id, offsets, results,
+                                                            workers))
+        except RunFailed as exc:
+            error = str(exc)
+        else:
+            if report.interrupted:
+                return False, best
         runs = [r for i in range(len(batches)) if i in results for r in results[i]]
         value = None if error is not None else aggregate(runs)
         metrics = summarize_runs(runs) if runs and error is None else None
@@ -215,121 +245,29 @@ class StudyRunner(threading.Thread):
             self.orch._published(self.study_id, driver.policy)
         return True, best
 
-    def _run_batches(self, objective: ObjectiveHandle, req: Request, batches: list[list[int]],
-                     eval_id: int, results: dict[int, list[dict[str, float]]],
-                     workers: set[str]) -> str | None | object:
-        """Submit every batch not stored yet and store results as they come.
 
-        Failure rule (DESIGN.md §5, docs/reliability.md): a batch whose attempt fails — the
-        objective raised or returned NaN/inf, the batch ran past ``batch_timeout``, its worker
-        was lost — is resubmitted, up to ``batch_attempts`` attempts; a batch lost by the broker
-        (an outage) is resubmitted without counting. Returns ``None`` on success, the reason of
-        the last failed attempt when a batch used up its attempts (the evaluation is then
-        failed and its point skipped), or ``_INTERRUPTED`` when the runner was told to stop.
-        """
-        executor = self.orch.executor
-        offsets = np.cumsum([0] + [len(b) for b in batches]).tolist()
-        pending: dict[futures.Future[Any], _Pending] = {}
-        timeout = self.orch.batch_timeout
+class _StoreSink:
+    """The batch runner's sink for one evaluation: the SQL store (attempts persist there, so a
+    restarted orchestrator continues a batch's count) plus what the runner thread tells."""
 
-        def submit(i: int, counted: bool = True) -> None:
-            attempts = self.store.mark_dispatched(eval_id, i, counted=counted)
-            delay = 0.5
-            while True:
-                try:
-                    fut = executor.submit(objective, req.z, req.theta, batches[i])
-                    break
-                except ExecutorUnavailable as exc:  # the broker is down: wait for it
-                    log.warning("cannot submit batch %d of evaluation %d: %s", i, eval_id, exc)
-                    if self.stop_event.wait(delay):
-                        raise _Stop from None
-                    delay = min(5.0, delay * 2)
-            pending[fut] = _Pending(i, attempts, time.monotonic())
+    def __init__(self, runner: StudyRunner, eval_id: int, offsets: list[int],
+                 results: dict[int, list[dict[str, float]]], workers: set[str]) -> None:
+        self.runner, self.eval_id, self.offsets = runner, eval_id, offsets
+        self.results, self.workers = results, workers
 
-        try:
-            for i in range(len(batches)):
-                if i not in results:
-                    submit(i)
-            last_check = time.monotonic()
-            while pending:
-                done, _ = futures.wait(list(pending), timeout=0.2,
-                                       return_when=futures.FIRST_COMPLETED)
-                if self.stop_event.is_set():
-                    return _INTERRUPTED
-                now = time.monotonic()
-                if now - last_check > 1.0:
-                    last_check = now
-                    if self.store.status_of(self.study_id) == "cancelled":
-                        return _INTERRUPTED
-                failures: list[tuple[_Pending, str | None]] = []  # (batch, reason or lost)
-                for fut in done:
-                    p = pending.pop(fut)
-                    try:
-                        res = fut.result()
-                    except BatchLost as exc:
-                        log.warning("batch %d of evaluation %d lost: %s", p.index, eval_id, exc)
-                        failures.append((p, None))
-                        continue
-                    except ObjectiveError as exc:
-                        failures.append((p, str(exc)))
-                        continue
-                    except Exception as exc:  # noqa: BLE001 - lost worker, broken pool
-                        failures.append((p, f"{type(exc).__name__}: {exc}"))
-                        continue
-                    seconds = getattr(res, "seconds", None) or (now - p.submitted)
-                    worker = getattr(res, "worker", None) or executor_name(executor)
-                    self.store.store_batch_result(self.study_id, eval_id, p.index, list(res),
-                                                  worker, seconds, offsets[p.index])
-                    self.orch._observe_batch(seconds)
-                    results[p.index] = list(res)
-                    workers.add(worker)
-                if timeout is not None:
-                    for fut, p in list(pending.items()):
-                        if p.started is None and (fut.running() or fut.done()):
-                            p.started = now
-                        if p.started is not None and now - p.started > timeout:
-                            fut.cancel()
-                            del pending[fut]
-                            failures.append((p, f"batch timed out after {timeout:g} s "
-                                                f"(CTX_BATCH_TIMEOUT)"))
-                for p, reason in failures:
-                    if reason is None:
-                        submit(p.index, counted=False)
-                        continue
-                    log.warning("batch %d of evaluation %d, attempt %d/%d failed: %s", p.index,
-                                eval_id, p.attempt, self.orch.batch_attempts, reason)
-                    self.store.batch_failed(eval_id, p.index, reason)
-                    if p.attempt >= self.orch.batch_attempts:
-                        return (f"batch {p.index} failed {p.attempt} times; last: {reason}")
-                    submit(p.index)
-            return None
-        except _Stop:
-            return _INTERRUPTED
-        finally:
-            for fut in pending:
-                fut.cancel()
+    def dispatched(self, key: int, counted: bool) -> int:
+        return self.runner.store.mark_dispatched(self.eval_id, key, counted=counted)
 
+    def stored(self, key: int, outcome: BatchOutcome) -> None:
+        r = self.runner
+        r.store.store_batch_result(r.study_id, self.eval_id, key, outcome.runs, outcome.worker,
+                                   outcome.seconds, self.offsets[key])
+        r.orch._observe_batch(outcome.seconds)
+        self.results[key] = list(outcome.runs)
+        self.workers.add(outcome.worker)
 
-@dataclass
-class _Pending:
-    """A submitted batch: its index, attempt number, and when it was submitted and started."""
-
-    index: int
-    attempt: int
-    submitted: float
-    started: float | None = None
-
-
-class _Stop(Exception):
-    """The runner was told to stop while waiting to submit."""
-
-
-_INTERRUPTED = object()
-
-
-def executor_name(executor: Executor) -> str:
-    """A worker label for executors whose results carry none (the local pool)."""
-    return f"local:{socket.gethostname()}:{type(executor).__name__}"
+    def attempt_failed(self, key: int, attempt: int, reason: str) -> None:
+        self.runner.store.batch_failed(self.eval_id, key, reason)
 
 
 class Orchestrator:

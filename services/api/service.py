@@ -218,16 +218,12 @@ class StudyService:
 
 
 def study_surrogate(store: Store, study_id: str, spec: StudySpec) -> dict | None:
-    """The final surrogate of a study (``Surrogate.to_dict()``), rebuilt without refitting from
-    the told evaluations and the checkpoint stored with the last one (``StudyDriver.restore``);
-    ``None`` before the first checkpoint."""
-    from ctxcore.driver import StudyDriver
+    """The final surrogate of a study (``Surrogate.to_dict()``) of its driver rebuilt from SQL
+    (:func:`~services.api.orchestrator.restore_driver`); ``None`` before the first evaluation."""
+    from services.api.orchestrator import restore_driver
 
-    obs, checkpoint = store.told_observations(study_id)
-    if not obs or checkpoint is None:
-        return None
-    driver = StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
-    return driver.surrogate.to_dict()
+    driver = restore_driver(store, study_id, spec)
+    return driver.surrogate.to_dict() if driver.history else None
 
 
 def _predict(policy: Policy, study_id: str, contexts: Sequence[Sequence[float]]

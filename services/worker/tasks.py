@@ -1,52 +1,47 @@
-"""Thin tasks: deserialize, call ctxcore, return a small JSON result."""
+"""The one task: deserialize a batch, run it with ctxcore, return a small JSON result."""
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
 from celery import Task
 
+from ctxcore import shared
 from ctxcore.errors import ObjectiveError
-from ctxcore.executors import run_batch
+from ctxcore.executors import Batch, Run, run_batch
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.worker.celery_app import app
 
+#: Must match ``services.api.executors.SHARED_PREFIX`` (the client writes, the worker reads).
+SHARED_PREFIX = "ctx-shared-"
 
-@app.task(name="ctx.evaluate_batch", bind=True)
-def evaluate_batch(self: Task, objective: str, params: dict[str, Any], z: list[float],
-                   theta: list[float], seeds: list[int]) -> dict[str, Any]:
-    """Run one batch of seeds of ``J(z, θ)``.
 
-    Returns ``{"runs": [{"value": ..., ...}, ...] (seed order), "worker", "seconds"}``, or
-    ``{"error": message, "worker", "seconds"}`` when the objective failed (a user error, not
-    retried). Idempotent: the orchestrator keys results by (evaluation, batch index).
+def _load_shared(key: str) -> str | bytes | None:
+    """A payload the client shared (``CeleryExecutor.share``), from the result backend."""
+    return app.backend.client.get(SHARED_PREFIX + key)  # type: ignore[no-any-return]
+
+
+shared.add_loader(_load_shared)
+
+
+@app.task(name="ctx.run_batch", bind=True)
+def run_batch_task(self: Task, objective: str, params: dict[str, Any],
+                   runs: list[list[Any]]) -> dict[str, Any]:
+    """Run one batch: ``runs`` is ``[[z, θ, seed], ...]`` of the objective ``objective`` with
+    ``params`` (a registered name or an import path; params may hold keys of shared payloads).
+
+    Returns ``{"runs": [{"value": ..., ...}, ...] (batch order), "worker", "seconds"}``, or
+    ``{"error": message, "worker", "seconds"}`` when the objective failed (a user error; the
+    client's runner decides about retrying). Idempotent: results are keyed by the caller.
     """
     t0 = time.perf_counter()
-    worker = f"{self.request.hostname or 'celery'}/{os.getpid()}"
+    worker = f"{self.request.hostname or 'celery'}"
+    batch = Batch(ObjectiveHandle(objective, params),
+                  tuple(Run(tuple(z), tuple(t), int(s)) for z, t, s in runs))
     try:
-        runs = run_batch(ObjectiveHandle(objective, params), z, theta, seeds)
+        out = run_batch(batch)
     except ObjectiveError as exc:
         return {"error": str(exc), "worker": worker, "seconds": time.perf_counter() - t0}
-    return {"runs": runs, "worker": worker, "seconds": time.perf_counter() - t0}
-
-
-@app.task(name="ctx.evaluate_runs", bind=True)
-def evaluate_runs(self: Task, task: dict[str, Any], indices: list[int]) -> dict[str, Any]:
-    """Run scenarios ``indices`` of one controller of ``ctx evaluate`` (``ctxcore.evaluation``).
-
-    ``task`` is ``RunTask.to_dict()``. Returns ``{"runs": [flat record, ...] (index order),
-    "worker", "seconds"}`` or ``{"error": message, ...}``. Idempotent: the client keys runs by
-    (controller, scenario index) and stores each once.
-    """
-    from ctxcore.evaluation import RunTask
-
-    t0 = time.perf_counter()
-    worker = f"{self.request.hostname or 'celery'}/{os.getpid()}"
-    try:
-        runs = RunTask.from_dict(task).run_many(indices)
-    except Exception as exc:  # report it to the client, which stops with the message
-        return {"error": f"{type(exc).__name__}: {exc}", "worker": worker,
-                "seconds": time.perf_counter() - t0}
-    return {"runs": runs, "worker": worker, "seconds": time.perf_counter() - t0}
+    return {"runs": out.runs, "worker": f"{worker}/{out.worker.rpartition('/')[2]}",
+            "seconds": out.seconds}

@@ -1,0 +1,234 @@
+"""The batch runner: the one loop that submits batches, retries them and hands results over.
+
+Every caller goes through :class:`BatchRunner`: :func:`ctxcore.run_study` (an in-memory sink),
+the service's orchestrator (the SQL store) and ``ctx evaluate`` (its ``runs.jsonl``). A caller
+gives a list of :class:`Job` (a key of its own and a :class:`~ctxcore.executors.Batch`) and a
+:class:`ResultSink`; the runner submits them to an :class:`~ctxcore.executors.Executor`, at most
+``window`` at a time, and gives each outcome to the sink the moment it arrives.
+
+**The failure rule** (the only one; docs/reliability.md). An *attempt* of a batch fails when
+
+* the objective raised or returned NaN/inf (:class:`~ctxcore.errors.ObjectiveError`),
+* the batch ran longer than ``timeout`` seconds since it started,
+* its worker died (:class:`~ctxcore.errors.WorkerLost`) or the executor failed it otherwise.
+
+A failed attempt is reported to the sink and the batch is resubmitted, up to ``attempts``
+attempts in all; the batch that uses them up ends the run with :class:`RunFailed` naming the
+last reason (the batches still in flight are cancelled; what was stored stays stored). A batch
+lost through no fault of its own (:class:`~ctxcore.errors.BatchLost`: the broker went away) is
+resubmitted without counting an attempt, and while the executor cannot take work
+(:class:`~ctxcore.errors.ExecutorUnavailable`) the runner waits for it with backoff (0.5 s
+doubling to 5 s). ``should_stop()`` is checked every ``poll`` seconds; once it is true the run
+returns ``interrupted`` at once, leaving the batches in flight to the executor.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Hashable, Sequence
+from concurrent import futures
+from dataclasses import dataclass
+from typing import Generic, Protocol, TypeVar
+
+from ctxcore.errors import BatchLost, CtxError, ExecutorUnavailable, ObjectiveError
+from ctxcore.executors import Batch, BatchOutcome, Executor
+
+log = logging.getLogger("ctx.runner")
+
+K = TypeVar("K", bound=Hashable)
+K_contra = TypeVar("K_contra", bound=Hashable, contravariant=True)
+
+
+@dataclass(frozen=True)
+class Job(Generic[K]):
+    """A batch and the caller's key for it (a batch index, ``(controller, first index)``)."""
+
+    key: K
+    batch: Batch
+
+
+class ResultSink(Protocol[K_contra]):
+    """Where the runner puts what happens to each job; every method is called from the thread
+    that called :meth:`BatchRunner.run`."""
+
+    def dispatched(self, key: K_contra, counted: bool) -> int:
+        """A job is being submitted; return its attempt number (1 for the first). ``counted``
+        is false for a resubmission that does not count (a batch lost by the broker). A sink
+        that persists attempts (the SQL store) continues the count of an earlier process."""
+
+    def stored(self, key: K_contra, outcome: BatchOutcome) -> None:
+        """The job finished: keep its outcome (idempotently: a job may finish twice)."""
+
+    def attempt_failed(self, key: K_contra, attempt: int, reason: str) -> None:
+        """An attempt of the job failed for ``reason`` (it may be resubmitted)."""
+
+
+class MemorySink(Generic[K]):
+    """A :class:`ResultSink` that keeps outcomes in a dict and counts attempts itself."""
+
+    def __init__(self) -> None:
+        self.outcomes: dict[K, BatchOutcome] = {}
+        self.attempts: dict[K, int] = {}
+        self.failures: list[tuple[K, int, str]] = []
+
+    def dispatched(self, key: K, counted: bool) -> int:
+        n = self.attempts.get(key, 0) + (1 if counted else 0)
+        self.attempts[key] = max(1, n)
+        return self.attempts[key]
+
+    def stored(self, key: K, outcome: BatchOutcome) -> None:
+        self.outcomes.setdefault(key, outcome)
+
+    def attempt_failed(self, key: K, attempt: int, reason: str) -> None:
+        self.failures.append((key, attempt, reason))
+
+
+class RunFailed(CtxError):
+    """A batch failed on every attempt; ``key`` and ``reason`` (of the last attempt) say which
+    and why."""
+
+    def __init__(self, key: Hashable, attempts: int, reason: str) -> None:
+        super().__init__(f"batch {key} failed {attempts} times; last: {reason}")
+        self.key = key
+        self.attempts = attempts
+        self.reason = reason
+
+
+@dataclass
+class RunReport:
+    """What :meth:`BatchRunner.run` did: jobs stored by this call, and whether it was stopped."""
+
+    stored: int = 0
+    interrupted: bool = False
+
+
+@dataclass
+class _InFlight(Generic[K]):
+    job: Job[K]
+    attempt: int
+    submitted: float
+    started: float | None = None
+
+
+class _Stopped(Exception):
+    """``should_stop()`` became true while waiting for the executor."""
+
+
+@dataclass
+class BatchRunner:
+    """Runs jobs on ``executor`` under the module's failure rule.
+
+    Args:
+        executor: where batches run.
+        attempts: attempts per batch before the run fails (≥ 1).
+        timeout: seconds a started batch may run before its attempt counts as failed
+            (``None``: no limit).
+        window: most batches in flight at once (``None``: all of them).
+        should_stop: polled every ``poll`` seconds; true interrupts the run.
+    """
+
+    executor: Executor
+    attempts: int = 3
+    timeout: float | None = None
+    window: int | None = None
+    should_stop: Callable[[], bool] | None = None
+    poll: float = 0.2
+
+    def run(self, jobs: Sequence[Job[K]], sink: ResultSink[K]) -> RunReport:
+        """Run every job; returns when all are stored or the run was interrupted.
+
+        Raises :class:`RunFailed` when a batch used up its attempts.
+        """
+        if self.attempts < 1:
+            raise ValueError("attempts must be at least 1")
+        queue: deque[Job[K]] = deque(jobs)
+        flight: dict[futures.Future[BatchOutcome], _InFlight[K]] = {}
+        report = RunReport()
+        window = self.window or max(1, len(queue))
+        try:
+            while queue or flight:
+                while queue and len(flight) < window:
+                    self._submit(queue.popleft(), sink, flight, counted=True)
+                done, _ = futures.wait(list(flight), timeout=self.poll,
+                                       return_when=futures.FIRST_COMPLETED)
+                if self._stopping():
+                    report.interrupted = True
+                    return report
+                now = time.monotonic()
+                failed: list[tuple[_InFlight[K], str | None]] = []  # None: lost, not counted
+                for fut in done:
+                    item = flight.pop(fut)
+                    reason = _failure(fut)
+                    if reason is _OK:
+                        sink.stored(item.job.key, fut.result())
+                        report.stored += 1
+                    else:
+                        failed.append((item, reason))  # type: ignore[arg-type]
+                if self.timeout is not None:
+                    for fut, item in list(flight.items()):
+                        if item.started is None and (fut.running() or fut.done()):
+                            item.started = now
+                        if item.started is not None and now - item.started > self.timeout:
+                            fut.cancel()
+                            del flight[fut]
+                            failed.append((item, f"batch timed out after {self.timeout:g} s"))
+                for item, why in failed:
+                    if why is None:
+                        log.warning("batch %s lost; resubmitting it", item.job.key)
+                        self._submit(item.job, sink, flight, counted=False)
+                        continue
+                    log.warning("batch %s, attempt %d/%d failed: %s", item.job.key,
+                                item.attempt, self.attempts, why)
+                    sink.attempt_failed(item.job.key, item.attempt, why)
+                    if item.attempt >= self.attempts:
+                        raise RunFailed(item.job.key, item.attempt, why)
+                    self._submit(item.job, sink, flight, counted=True)
+            return report
+        except _Stopped:
+            report.interrupted = True
+            return report
+        finally:
+            for fut in flight:
+                fut.cancel()
+
+    def _stopping(self) -> bool:
+        return self.should_stop is not None and bool(self.should_stop())
+
+    def _submit(self, job: Job[K], sink: ResultSink[K],
+                flight: dict[futures.Future[BatchOutcome], _InFlight[K]], *,
+                counted: bool) -> None:
+        attempt = sink.dispatched(job.key, counted)
+        delay = 0.5
+        while True:
+            try:
+                fut = self.executor.submit(job.batch)
+                break
+            except ExecutorUnavailable as exc:  # the broker is down: wait for it
+                log.warning("cannot submit batch %s: %s; retrying in %.1f s", job.key, exc, delay)
+                deadline = time.monotonic() + delay
+                while time.monotonic() < deadline:
+                    if self._stopping():
+                        raise _Stopped from None
+                    time.sleep(min(self.poll, max(0.0, deadline - time.monotonic())))
+                delay = min(5.0, delay * 2)
+        flight[fut] = _InFlight(job, attempt, time.monotonic())
+
+
+_OK = object()
+
+
+def _failure(fut: futures.Future[BatchOutcome]) -> object:
+    """``_OK``, ``None`` for a lost batch (resubmitted, not counted), else the reason."""
+    if fut.cancelled():
+        return "cancelled by the executor"
+    exc = fut.exception()
+    if exc is None:
+        return _OK
+    if isinstance(exc, BatchLost):
+        log.warning("batch lost: %s", exc)
+        return None
+    if isinstance(exc, ObjectiveError):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"

@@ -1,0 +1,160 @@
+"""The batch runner's one failure rule (ctxcore/runner.py), on real executors where one can
+produce the fault, and on a scripted executor for the broker's faults (a lost batch, an
+unreachable broker), which the Celery tests of test_reliability.py inject for real."""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent import futures
+
+import numpy as np
+import pytest
+
+from ctxcore import shared
+from ctxcore.errors import BatchLost, ExecutorUnavailable, ObjectiveError
+from ctxcore.executors import (
+    Batch,
+    BatchOutcome,
+    InProcessExecutor,
+    ProcessPoolExecutor,
+    Run,
+    results_of,
+    run_batch,
+)
+from ctxcore.runner import BatchRunner, Job, MemorySink, RunFailed
+
+
+def _square(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    return {"value": float(z[0] ** 2 + theta[0] + seed), "seed": float(seed)}
+
+
+def _jobs(n: int, per: int = 2) -> list[Job[int]]:
+    return [Job(i, Batch.repeat(_square, [0.5], [1.0], range(i * per, (i + 1) * per)))
+            for i in range(n)]
+
+
+class Scripted(InProcessExecutor):
+    """Runs batches in process, but fails the first submissions as scripted: ``faults`` maps a
+    job's first seed to a list of exceptions, one per submission, raised before it runs
+    (``ExecutorUnavailable`` from ``submit``, anything else from the future)."""
+
+    def __init__(self, faults: dict[int, list[BaseException]]) -> None:
+        self.faults = {k: list(v) for k, v in faults.items()}
+        self.submits: list[int] = []
+
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        first = batch.runs[0].seed
+        self.submits.append(first)
+        todo = self.faults.get(first)
+        exc = todo.pop(0) if todo else None
+        if isinstance(exc, ExecutorUnavailable):
+            raise exc
+        fut: futures.Future[BatchOutcome] = futures.Future()
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(run_batch(batch))
+        return fut
+
+
+def test_results_come_back_in_batch_order_whatever_the_window():
+    for window in (None, 1, 2):
+        sink: MemorySink[int] = MemorySink()
+        report = BatchRunner(InProcessExecutor(), window=window).run(_jobs(3), sink)
+        assert report.stored == 3 and not report.interrupted
+        assert [r["seed"] for r in results_of(sink.outcomes)] == [0, 1, 2, 3, 4, 5]
+        # value = z² + θ + seed, in closed form
+        assert [r["value"] for r in results_of(sink.outcomes)] == [1.25 + s for s in range(6)]
+
+
+def test_a_failing_attempt_is_retried_then_the_run_fails_with_the_last_reason():
+    err = ObjectiveError("objective raised at seed 2: RuntimeError: diverged")
+    ex = Scripted({2: [err, err]})
+    sink: MemorySink[int] = MemorySink()
+    BatchRunner(ex, attempts=3).run(_jobs(2), sink)  # 2 failures, the 3rd attempt succeeds
+    assert ex.submits.count(2) == 3 and sink.attempts[1] == 3
+    assert [(k, a) for k, a, _ in sink.failures] == [(1, 1), (1, 2)]
+
+    ex = Scripted({2: [err] * 3})
+    sink = MemorySink()
+    with pytest.raises(RunFailed) as info:
+        BatchRunner(ex, attempts=3).run(_jobs(2), sink)
+    assert info.value.key == 1 and info.value.attempts == 3
+    assert str(info.value) == f"batch 1 failed 3 times; last: {err}"
+    assert 0 in sink.outcomes  # what was stored stays stored
+
+
+def test_a_lost_batch_is_resubmitted_without_counting():
+    ex = Scripted({0: [BatchLost("broker restarted")] * 5})
+    sink: MemorySink[int] = MemorySink()
+    BatchRunner(ex, attempts=1).run(_jobs(1), sink)  # 1 attempt allowed, 5 losses survived
+    assert ex.submits == [0] * 6 and sink.attempts[0] == 1 and not sink.failures
+    assert results_of(sink.outcomes)[0]["value"] == 1.25
+
+
+def test_other_executor_failures_count_as_attempts():
+    ex = Scripted({0: [RuntimeError("task FAILURE: WorkerLostError")]})
+    sink: MemorySink[int] = MemorySink()
+    BatchRunner(ex, attempts=2).run(_jobs(1), sink)
+    assert sink.failures == [(0, 1, "RuntimeError: task FAILURE: WorkerLostError")]
+
+
+def test_an_unreachable_executor_is_waited_for_with_backoff():
+    ex = Scripted({0: [ExecutorUnavailable("broker unreachable")] * 2})
+    sink: MemorySink[int] = MemorySink()
+    t0 = time.monotonic()
+    BatchRunner(ex, attempts=1, poll=0.05).run(_jobs(1), sink)
+    waited = time.monotonic() - t0
+    assert ex.submits == [0, 0, 0] and 0 in sink.outcomes and not sink.failures
+    assert waited >= 0.5 + 1.0  # 0.5 s, then 1 s
+
+
+def test_should_stop_interrupts_a_wait_for_the_executor():
+    ex = Scripted({0: [ExecutorUnavailable("down")] * 100})
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    report = BatchRunner(ex, should_stop=stop.is_set, poll=0.05).run(_jobs(1), MemorySink())
+    assert report.interrupted and report.stored == 0
+
+
+def _sleepy(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
+    time.sleep(float(z[0]))
+    return float(seed)
+
+
+def test_a_batch_running_past_the_timeout_is_a_failed_attempt():
+    with ProcessPoolExecutor(1) as pool:
+        sink: MemorySink[int] = MemorySink()
+        job = Job(0, Batch(_sleepy, (Run((3.0,), (0.0,), 7),)))
+        with pytest.raises(RunFailed, match=r"batch 0 failed 1 times; last: batch timed out "
+                                            r"after 0.5 s"):
+            BatchRunner(pool, attempts=1, timeout=0.5, poll=0.05).run([job], sink)
+
+
+def test_an_objective_error_from_a_process_pool_names_the_seed():
+    with ProcessPoolExecutor(1) as pool:
+        job = Job(0, Batch.repeat(_raises_at_3, [0.0], [0.0], [1, 2, 3]))
+        with pytest.raises(RunFailed, match="objective raised at seed 3: ValueError: bad seed"):
+            BatchRunner(pool, attempts=2).run([job], MemorySink())
+
+
+def _raises_at_3(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
+    if seed == 3:
+        raise ValueError("bad seed")
+    return 0.0
+
+
+def _reads_shared(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
+    key = "".join(chr(int(c)) for c in z)
+    return float(shared.load(key)["scale"]) * seed
+
+
+def test_shared_payloads_reach_the_pool_processes_by_key():
+    with ProcessPoolExecutor(1) as pool:
+        key = pool.share({"scale": 2.5, "big": list(range(1000))})
+        z = [float(ord(c)) for c in key]
+        out = pool.submit(Batch.repeat(_reads_shared, z, [0.0], [2, 4])).result(60)
+        assert [r["value"] for r in out.runs] == [5.0, 10.0]
+    with pytest.raises(ObjectiveError, match="shared payload 0000 not found"):
+        shared.load("0000")
