@@ -22,7 +22,6 @@ from ctxcore import Box, Policy  # noqa: E402
 from ctxcore.models.solution import SolutionModel  # noqa: E402
 from ctxcore.models.surrogate import Surrogate  # noqa: E402
 from ctxcore.objectives import get  # noqa: E402
-from ctxcore.policy import export_solution_model  # noqa: E402
 
 
 def main() -> None:
@@ -34,7 +33,7 @@ def main() -> None:
         t = contexts.from_unit(rng.random(2))
         sm.add(t, np.clip([np.sin(t[0]) + 0.3 * t[1], 0.5 * np.cos(t[1])], -2, 2))
     sm.fit(seed=0)
-    policy = Policy.from_json(Policy(export_solution_model(sm)).to_json())
+    policy = Policy.from_json(Policy(sm.export()).to_json())
     theta = np.array([0.3, -0.7])
     batch = contexts.from_unit(rng.random((100, 2)))
     one = stats(time_calls(lambda: policy.predict(theta), n=20000, warmup=500), "us")

@@ -23,7 +23,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench.study_speedup import load_study_dir  # noqa: E402
 from ctxcore.models.common import exact  # noqa: E402
 from ctxcore.models.solution import SolutionModel  # noqa: E402
-from ctxcore.policy import export_solution_model  # noqa: E402
 from ctxcore.spec import StudySpec  # noqa: E402
 
 
@@ -43,8 +42,7 @@ def best_observed_policy(directory: Path) -> tuple[dict, list[dict]]:
         table.append({"outer": j, "theta": best.theta, "z": best.z, "value": best.value})
     with exact():
         model.fit(seed=spec.seed)
-        artifact = export_solution_model(model, version=study.policy_version or 0,
-                                         study_id=study.id)
+        artifact = model.export(version=study.policy_version or 0, study_id=study.id)
     return artifact, table
 
 

@@ -31,7 +31,7 @@ from ctxcore.errors import StudyStateError
 from ctxcore.models.solution import SolutionModel
 from ctxcore.models.surrogate import ConstraintModel, Surrogate
 from ctxcore.outcomes import bound, outcome
-from ctxcore.policy import Policy, export_solution_model
+from ctxcore.policy import Policy
 from ctxcore.seeding import derive, sobol
 from ctxcore.spec import StudySpec
 
@@ -391,8 +391,7 @@ class StudyDriver:
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
 
     def _publish(self) -> None:
-        art = export_solution_model(self.solution_model, version=self.policy_version,
-                                    study_id=self.study_id)
+        art = self.solution_model.export(version=self.policy_version, study_id=self.study_id)
         self.policy = Policy(art)
 
     # -- checkpoint and restore ------------------------------------------------------------

@@ -831,14 +831,13 @@ def write_report(out: Path, records: Mapping[tuple[str, int], dict[str, Any]],
 def refit_policy(policy: Policy, kernel: str, seed: int = 0) -> Policy:
     """A solution model with ``kernel`` refitted on the policy's own ``(θ_j, z*_j)`` pairs."""
     from ctxcore.models.solution import SolutionModel
-    from ctxcore.policy import export_solution_model
 
     thetas, zs = policy.solutions
     sm = SolutionModel(policy.contexts, policy.variables, kernel=kernel)
     for t, z in zip(thetas, zs, strict=True):
         sm.add(t, z)
     sm.fit(derive(seed, "evaluate-refit", {"matern32": 0, "rbf": 1, "dkl": 2}.get(kernel, 3)))
-    return Policy(export_solution_model(sm, version=policy.version, study_id=policy.study_id))
+    return Policy(sm.export(version=policy.version, study_id=policy.study_id))
 
 
 def policy_heatmaps(policies: Sequence[tuple[str, Policy]], path: Path,

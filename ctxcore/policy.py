@@ -13,15 +13,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ctxcore.errors import SpecError
 from ctxcore.space import Box, Dim
-
-if TYPE_CHECKING:
-    from ctxcore.models.solution import SolutionModel
 
 FORMAT = "ctx-policy/1"
 _SQRT3 = math.sqrt(3.0)
@@ -38,14 +35,16 @@ class Prediction:
     in_domain: np.ndarray | bool
 
 
-def _scaled_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def scaled_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distances between the rows of ``a (..., n, d)`` and ``b (..., m, d)``."""
     diff = a[..., :, None, :] - b[..., None, :, :]
     return np.sqrt(np.maximum(np.einsum("...ijk,...ijk->...ij", diff, diff), 0.0))
 
 
-def _kernel_values(kind: str, d: np.ndarray) -> np.ndarray:
-    """Stationary kernel of scaled distances ``d``."""
+def kernel_values(kind: str, d: np.ndarray) -> np.ndarray:
+    """Stationary kernel ``k(d)`` (``matern32``, ``matern52`` or ``rbf``) of scaled distances
+    ``d``; the one numpy copy of the kernels, shared by the policy, the exporter of
+    :class:`~ctxcore.models.solution.SolutionModel` and the surrogate's closed-form mean."""
     if kind == "matern32":
         s = _SQRT3 * d
         return (1.0 + s) * np.exp(-s)
@@ -54,6 +53,16 @@ def _kernel_values(kind: str, d: np.ndarray) -> np.ndarray:
         return (1.0 + s + s * s / 3.0) * np.exp(-s)
     # rbf, also the base kernel of the deep kernel
     return np.exp(-0.5 * d * d)
+
+
+def mlp_features(layers: list[tuple[np.ndarray, np.ndarray]], u: np.ndarray) -> np.ndarray:
+    """The deep kernel's feature map: ``(weight, bias)`` linear layers, ReLU between them
+    (the identity when ``layers`` is empty)."""
+    for i, (W, b) in enumerate(layers):
+        u = u @ W.T + b
+        if i < len(layers) - 1:
+            u = np.maximum(u, 0.0)
+    return u
 
 
 class Policy:
@@ -99,20 +108,16 @@ class Policy:
 
     # -- evaluation ------------------------------------------------------------------------
     def _features(self, u: np.ndarray) -> np.ndarray:
-        for i, (W, b) in enumerate(self._layers):
-            u = u @ W.T + b
-            if i < len(self._layers) - 1:
-                u = np.maximum(u, 0.0)
-        return u
+        return mlp_features(self._layers, u)
 
     def _k_star(self, u: np.ndarray) -> np.ndarray:
         f = self._features(u) * self._inv_ls
-        return _kernel_values(self._kind, _scaled_distances(f, self._Xf))
+        return kernel_values(self._kind, scaled_distances(f, self._Xf))
 
     def _predict_independent(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean ``(n, Q)`` and covariance ``(n, Q, Q)`` (diagonal) of independent outputs."""
         f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
-        ks = _kernel_values(self._kind, _scaled_distances(f, self._Xf)) * self._s[:, None, None]
+        ks = kernel_values(self._kind, scaled_distances(f, self._Xf)) * self._s[:, None, None]
         mean = self._loc + (self._m + np.einsum("qnj,jq->nq", ks, self._W)) * self._scale
         v = np.einsum("qij,qnj->nqi", self._Linv, ks)
         var = np.maximum(self._s - np.einsum("nqi,nqi->nq", v, v), 0.0)
@@ -182,107 +187,3 @@ class Policy:
         if version is not None:
             art["version"] = int(version)
         return Policy(art)
-
-
-def export_solution_model(sm: SolutionModel, *, version: int = 0,
-                          study_id: str | None = None) -> dict[str, Any]:
-    """Build the artifact of a fitted :class:`~ctxcore.models.solution.SolutionModel`.
-
-    The weights are computed here in numpy from the fitted hyperparameters (not copied from
-    torch's caches), so the torch/numpy agreement test checks two computations of eq. (3).
-    """
-    import torch
-    from botorch.models import SingleTaskGP
-
-    from ctxcore.models.kernels import DeepKernel
-
-    model = sm.model
-    if isinstance(model, SingleTaskGP) and (model.num_outputs > 1 or sm.noise != "learned"):
-        return _export_independent(sm, version=version, study_id=study_id)
-    with torch.no_grad():
-        if isinstance(model, SingleTaskGP):
-            data_k = model.covar_module.base_kernel
-            B = model.covar_module.outputscale.reshape(1, 1).numpy()
-            means = np.array([float(model.mean_module.constant)])
-            Y = model.train_targets.numpy().reshape(-1, 1)
-            noise = model.likelihood.noise.reshape(-1).numpy()
-        else:
-            data_k = model.covar_module.data_covar_module
-            B = model.covar_module.task_covar_module.covar_matrix.to_dense().numpy()
-            means = np.array([float(m.constant) for m in model.mean_module.base_means])
-            Y = model.train_targets.numpy()
-            noise = model.likelihood.task_noises.reshape(-1).numpy()
-        X = model.train_inputs[0].numpy()
-        if isinstance(data_k, DeepKernel):
-            layers = [{"weight": m.weight.numpy().tolist(), "bias": m.bias.numpy().tolist()}
-                      for m in data_k.feature_extractor if isinstance(m, torch.nn.Linear)]
-            kernel = {"type": "dkl", "layers": layers,
-                      "lengthscale": data_k.base.lengthscale.reshape(-1).numpy().tolist()}
-        else:
-            kernel = {"type": sm.kernel,
-                      "lengthscale": data_k.lengthscale.reshape(-1).numpy().tolist()}
-        tf = model.outcome_transform
-        y_mean = tf.means.reshape(-1).numpy()
-        y_std = tf.stdvs.reshape(-1).numpy()
-    art: dict[str, Any] = {
-        "format": FORMAT, "study_id": study_id, "version": version,
-        "contexts": sm.contexts.to_list(), "variables": sm.variables.to_list(),
-        "model": "single" if B.shape[0] == 1 else "icm", "kernel": kernel,
-        "B": B.tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
-        "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
-    }
-    # Build K with the same numpy code the policy uses, then the weights and Cholesky factor.
-    probe = Policy({**art, "weights": np.zeros((len(X), B.shape[0])).tolist(),
-                    "chol_inv": np.eye(len(X) * B.shape[0]).tolist()})
-    K = probe._k_star(X)
-    A = np.kron(K, B) + np.kron(np.eye(len(K)), np.diag(noise))
-    L = np.linalg.cholesky(A)
-    Linv = np.linalg.solve(L, np.eye(len(A)))
-    alpha = Linv.T @ (Linv @ (Y - means).reshape(-1))
-    art["weights"] = (alpha.reshape(len(X), -1) @ B).tolist()
-    art["chol_inv"] = Linv.tolist()
-    art["solutions"] = {
-        "contexts": sm.contexts.from_unit(np.array(sm.thetas)).tolist(),
-        "variables": sm.variables.from_unit(np.array(sm.zs)).tolist(),
-    }
-    return art
-
-
-def _export_independent(sm: SolutionModel, *, version: int,
-                        study_id: str | None) -> dict[str, Any]:
-    """The artifact of independent outputs: per output ``q`` its lengthscales, outputscale
-    ``s_q`` (the diagonal of ``B``), noise, weights ``(s_q K_q + σ_q² I)⁻¹ (y_q − m_q)`` and
-    the inverse Cholesky factor of that matrix, computed in numpy from the hyperparameters."""
-    import torch
-
-    model = sm.model
-    with torch.no_grad():
-        ls = model.covar_module.base_kernel.lengthscale.reshape(sm.q, -1).numpy()
-        s = model.covar_module.outputscale.reshape(-1).numpy()
-        X = model.train_inputs[0]
-        X = (X[0] if X.dim() == 3 else X).numpy()  # Q copies of the contexts, or one
-        # learned (one per output) or given (one per solution and output)
-        noise = np.broadcast_to(model.likelihood.noise.reshape(sm.q, -1).numpy(),
-                                (sm.q, len(X)))
-        means = model.mean_module.constant.reshape(-1).numpy()
-        Y = model.train_targets.reshape(sm.q, -1).numpy()
-        tf = model.outcome_transform
-        y_mean = tf.means.reshape(-1).numpy()
-        y_std = tf.stdvs.reshape(-1).numpy()
-    f = X[None, :, :] / ls[:, None, :]
-    K = _kernel_values(sm.kernel, _scaled_distances(f, f)) * s[:, None, None]
-    A = K + noise[:, :, None] * np.eye(len(X))
-    Linv = np.linalg.inv(np.linalg.cholesky(A))
-    alpha = np.einsum("qji,qjk,qk->qi", Linv, Linv, Y - means[:, None])
-    return {
-        "format": FORMAT, "study_id": study_id, "version": version,
-        "contexts": sm.contexts.to_list(), "variables": sm.variables.to_list(),
-        "model": "independent", "kernel": {"type": sm.kernel, "lengthscale": ls.tolist()},
-        "B": np.diag(s).tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
-        "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
-        "weights": alpha.T.tolist(), "chol_inv": Linv.tolist(),
-        "solutions": {
-            "contexts": sm.contexts.from_unit(np.array(sm.thetas)).tolist(),
-            "variables": sm.variables.from_unit(np.array(sm.zs)).tolist(),
-        },
-    }

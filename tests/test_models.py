@@ -12,7 +12,6 @@ from ctxcore import Box, Policy
 from ctxcore.models.common import DTYPE, get_params
 from ctxcore.models.solution import SolutionModel, joint_covariance
 from ctxcore.models.surrogate import Surrogate
-from ctxcore.policy import export_solution_model
 
 
 def matern32(x1: np.ndarray, x2: np.ndarray, ls: np.ndarray) -> np.ndarray:
@@ -143,7 +142,7 @@ def test_icm_covariance_equals_eq3_by_hand():
 @pytest.mark.parametrize("q", [1, 2])
 def test_policy_numpy_equals_torch_posterior(kernel, q):
     sm = make_solution_model(kernel, q)
-    policy = Policy(export_solution_model(sm, version=3, study_id="abc"))
+    policy = Policy(sm.export(version=3, study_id="abc"))
     thetas = np.random.default_rng(2).uniform([-2, 0], [2, 4], size=(25, 2))
     mean_t, cov_t = sm.posterior(thetas)
     pred = policy.predict(thetas, clip=False)
@@ -157,7 +156,7 @@ def test_policy_numpy_equals_torch_posterior(kernel, q):
 
 def test_policy_json_round_trip_and_domain():
     sm = make_solution_model("matern32", 2)
-    policy = Policy(export_solution_model(sm, version=7, study_id="s1"))
+    policy = Policy(sm.export(version=7, study_id="s1"))
     text = policy.to_json()
     back = Policy.from_json(text)
     assert json.loads(text)["format"] == "ctx-policy/1" and back.version == 7
@@ -175,7 +174,7 @@ def test_policy_json_round_trip_and_domain():
 def test_policy_rejects_bad_contexts():
     from ctxcore.errors import SpecError
 
-    policy = Policy(export_solution_model(make_solution_model("matern32", 1)))
+    policy = Policy(make_solution_model("matern32", 1).export())
     with pytest.raises(SpecError, match="2 values"):
         policy.predict([1.0, 2.0, 3.0])
     with pytest.raises(SpecError, match="finite"):

@@ -44,6 +44,8 @@ from ctxcore.models.common import (
     set_params,
 )
 from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
+from ctxcore.policy import FORMAT as POLICY_FORMAT
+from ctxcore.policy import kernel_values, mlp_features, scaled_distances
 from ctxcore.seeding import sobol, torch_seed
 from ctxcore.space import Box
 
@@ -310,8 +312,98 @@ class SolutionModel(HyperparameterBacked):
             return acq(u).numpy()
 
     # -- export ----------------------------------------------------------------------------
-    def export(self) -> dict[str, Any]:
-        """The artifact of the numpy :class:`~ctxcore.policy.Policy` (version 0, no study id)."""
-        from ctxcore.policy import export_solution_model
+    def export(self, *, version: int = 0, study_id: str | None = None) -> dict[str, Any]:
+        """The artifact of the numpy :class:`~ctxcore.policy.Policy` of this fitted model.
 
-        return export_solution_model(self)
+        The weights are computed here in numpy from the fitted hyperparameters (not copied
+        from torch's caches), with the kernel code the policy uses, so the torch/numpy
+        agreement test checks two computations of eq. (3).
+        """
+        model = self.model
+        if isinstance(model, SingleTaskGP) and (model.num_outputs > 1 or self.noise != "learned"):
+            return self._export_independent(version=version, study_id=study_id)
+        with torch.no_grad():
+            if isinstance(model, SingleTaskGP):
+                data_k = model.covar_module.base_kernel
+                B = model.covar_module.outputscale.reshape(1, 1).numpy()
+                means = np.array([float(model.mean_module.constant)])
+                Y = model.train_targets.numpy().reshape(-1, 1)
+                noise = model.likelihood.noise.reshape(-1).numpy()
+            else:
+                data_k = model.covar_module.data_covar_module
+                B = model.covar_module.task_covar_module.covar_matrix.to_dense().numpy()
+                means = np.array([float(m.constant) for m in model.mean_module.base_means])
+                Y = model.train_targets.numpy()
+                noise = model.likelihood.task_noises.reshape(-1).numpy()
+            X = model.train_inputs[0].numpy()
+            if isinstance(data_k, DeepKernel):
+                layers = [{"weight": m.weight.numpy().tolist(), "bias": m.bias.numpy().tolist()}
+                          for m in data_k.feature_extractor if isinstance(m, torch.nn.Linear)]
+                kernel = {"type": "dkl", "layers": layers,
+                          "lengthscale": data_k.base.lengthscale.reshape(-1).numpy().tolist()}
+            else:
+                kernel = {"type": self.kernel,
+                          "lengthscale": data_k.lengthscale.reshape(-1).numpy().tolist()}
+            tf = model.outcome_transform
+            y_mean = tf.means.reshape(-1).numpy()
+            y_std = tf.stdvs.reshape(-1).numpy()
+        art: dict[str, Any] = {
+            "format": POLICY_FORMAT, "study_id": study_id, "version": version,
+            "contexts": self.contexts.to_list(), "variables": self.variables.to_list(),
+            "model": "single" if B.shape[0] == 1 else "icm", "kernel": kernel,
+            "B": B.tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
+            "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
+        }
+        # K from the artifact's own numbers, as the policy computes it (a list round-trips)
+        mlp = [(np.asarray(layer["weight"], float), np.asarray(layer["bias"], float))
+               for layer in kernel.get("layers", [])]
+        x = np.asarray(art["train_x"], float)
+        f = mlp_features(mlp, x) * (1.0 / np.asarray(kernel["lengthscale"], float).reshape(-1))
+        K = kernel_values("rbf" if kernel["type"] == "dkl" else kernel["type"],
+                          scaled_distances(f, f))
+        A = np.kron(K, B) + np.kron(np.eye(len(K)), np.diag(noise))
+        L = np.linalg.cholesky(A)
+        Linv = np.linalg.solve(L, np.eye(len(A)))
+        alpha = Linv.T @ (Linv @ (Y - means).reshape(-1))
+        art["weights"] = (alpha.reshape(len(X), -1) @ B).tolist()
+        art["chol_inv"] = Linv.tolist()
+        art["solutions"] = self._solutions()
+        return art
+
+    def _solutions(self) -> dict[str, Any]:
+        return {"contexts": self.contexts.from_unit(np.array(self.thetas)).tolist(),
+                "variables": self.variables.from_unit(np.array(self.zs)).tolist()}
+
+    def _export_independent(self, *, version: int, study_id: str | None) -> dict[str, Any]:
+        """The artifact of independent outputs: per output ``q`` its lengthscales, outputscale
+        ``s_q`` (the diagonal of ``B``), noise, weights ``(s_q K_q + σ_q² I)⁻¹ (y_q − m_q)``
+        and the inverse Cholesky factor of that matrix, computed in numpy from the
+        hyperparameters."""
+        model = self.model
+        with torch.no_grad():
+            ls = model.covar_module.base_kernel.lengthscale.reshape(self.q, -1).numpy()
+            s = model.covar_module.outputscale.reshape(-1).numpy()
+            X = model.train_inputs[0]
+            X = (X[0] if X.dim() == 3 else X).numpy()  # Q copies of the contexts, or one
+            # learned (one per output) or given (one per solution and output)
+            noise = np.broadcast_to(model.likelihood.noise.reshape(self.q, -1).numpy(),
+                                    (self.q, len(X)))
+            means = model.mean_module.constant.reshape(-1).numpy()
+            Y = model.train_targets.reshape(self.q, -1).numpy()
+            tf = model.outcome_transform
+            y_mean = tf.means.reshape(-1).numpy()
+            y_std = tf.stdvs.reshape(-1).numpy()
+        f = X[None, :, :] / ls[:, None, :]
+        K = kernel_values(self.kernel, scaled_distances(f, f)) * s[:, None, None]
+        A = K + noise[:, :, None] * np.eye(len(X))
+        Linv = np.linalg.inv(np.linalg.cholesky(A))
+        alpha = np.einsum("qji,qjk,qk->qi", Linv, Linv, Y - means[:, None])
+        return {
+            "format": POLICY_FORMAT, "study_id": study_id, "version": version,
+            "contexts": self.contexts.to_list(), "variables": self.variables.to_list(),
+            "model": "independent", "kernel": {"type": self.kernel, "lengthscale": ls.tolist()},
+            "B": np.diag(s).tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
+            "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
+            "weights": alpha.T.tolist(), "chol_inv": Linv.tolist(),
+            "solutions": self._solutions(),
+        }
