@@ -251,7 +251,7 @@ def test_adaptive2_argmax_matches_botorch(study_dir: Path) -> None:
         vals, _ = s.predict(np.array([ours, ref]), theta)
         assert vals[0] >= vals[1] - 1e-6  # as good as BoTorch's multi-start L-BFGS-B
     # reuse rule: an unchanged θ̂ does not re-solve, a moved one does
-    solver.reset(0)
+    solver.reset()
     solver(np.array([0.3, -0.4]))
     solver(np.array([0.3, -0.4 + 5e-4]))
     solver(np.array([0.5, -0.4]))
