@@ -1,8 +1,9 @@
-"""``ctx evaluate``: the paper's Table II protocol (``ctxcore.evaluation``) from the command line.
+"""``ctx evaluate``: the paper's Table II protocol (``ctxcore.objectives.cav.table2``) from
+the command line.
 
 This module only finds the inputs (a study in the service store, or ``policy.json`` and
 ``surrogate.json`` files), shows a progress bar and writes the figures; every number comes from
-``ctxcore.evaluation``.
+``ctxcore.objectives.cav.table2``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from rich.progress import (
 )
 
 from ctxcore.errors import ObjectiveError
-from ctxcore.evaluation import (
+from ctxcore.objectives.cav.params import CavParams
+from ctxcore.objectives.cav.table2 import (
     Controller,
     EvalSetup,
     LostRuns,
@@ -43,7 +45,6 @@ from ctxcore.evaluation import (
     trajectory_figures,
     write_report,
 )
-from ctxcore.objectives.cav.params import CavParams
 from ctxcore.policy import Policy
 
 

@@ -22,16 +22,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ctxcore.evaluation import (
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.models.surrogate_mean import MeanArgmax
+from ctxcore.objectives.cav import CavParams, run_metrics, simulate
+from ctxcore.objectives.cav.table2 import (
     CSV_FIELDS,
-    MeanArgmax,
     histogram,
     histogram_quantiles,
     make_scenarios,
     scenario_hash,
 )
-from ctxcore.models.surrogate import Surrogate
-from ctxcore.objectives.cav import CavParams, run_metrics, simulate
 from ctxcore.policy import Policy
 from services.cli import app
 from tests.service_fixtures import (  # noqa: F401
@@ -322,3 +322,4 @@ def test_timing_histogram_quantiles() -> None:
     assert med == pytest.approx(np.median(vals), rel=0.06)
     assert p99 == pytest.approx(np.quantile(vals, 0.99), rel=0.06)
     assert histogram_quantiles({}, (0.5,)) == [None]
+

@@ -19,7 +19,8 @@ def _loaded_after(code: str) -> set[str]:
 
 def test_ctxcore_imports_no_service_code():
     code = ("import ctxcore, ctxcore.study, ctxcore.driver, ctxcore.policy, ctxcore.metrics, "
-            "ctxcore.plots, ctxcore.client, ctxcore.objectives.cav, ctxcore.objectives.synthetic\n"
+            "ctxcore.plots, ctxcore.client, ctxcore.objectives.cav, ctxcore.objectives.synthetic, "
+            "ctxcore.objectives.cav.table2, ctxcore.models.surrogate_mean\n"
             "ctxcore.run_study, ctxcore.Policy, ctxcore.objectives.get('cav_intersection')")
     assert _loaded_after(code) == set()
 

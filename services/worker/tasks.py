@@ -34,13 +34,14 @@ def evaluate_batch(self: Task, objective: str, params: dict[str, Any], z: list[f
 
 @app.task(name="ctx.evaluate_runs", bind=True)
 def evaluate_runs(self: Task, task: dict[str, Any], indices: list[int]) -> dict[str, Any]:
-    """Run scenarios ``indices`` of one controller of ``ctx evaluate`` (``ctxcore.evaluation``).
+    """Run scenarios ``indices`` of one controller of ``ctx evaluate``
+    (``ctxcore.objectives.cav.table2``).
 
     ``task`` is ``RunTask.to_dict()``. Returns ``{"runs": [flat record, ...] (index order),
     "worker", "seconds"}`` or ``{"error": message, ...}``. Idempotent: the client keys runs by
     (controller, scenario index) and stores each once.
     """
-    from ctxcore.evaluation import RunTask
+    from ctxcore.objectives.cav.table2 import RunTask
 
     t0 = time.perf_counter()
     worker = f"{self.request.hostname or 'celery'}/{os.getpid()}"
