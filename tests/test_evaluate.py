@@ -323,3 +323,15 @@ def test_timing_histogram_quantiles() -> None:
     assert p99 == pytest.approx(np.quantile(vals, 0.99), rel=0.06)
     assert histogram_quantiles({}, (0.5,)) == [None]
 
+
+def test_csv_columns_follow_the_records_theta(tmp_path: Path) -> None:
+    """``theta1..thetaK`` from the records (the paper's 2-D θ gives ``CSV_FIELDS``)."""
+    from ctxcore.objectives.cav.table2 import csv_fields, write_csv
+
+    assert csv_fields(2) == CSV_FIELDS
+    rec = {k: 0 for k in csv_fields(3)}
+    write_csv(tmp_path / "runs.csv", [rec])
+    assert list(_rows(tmp_path / "runs.csv")[0]) == list(csv_fields(3))
+    assert [k for k in csv_fields(3) if k.startswith("theta")] == ["theta1", "theta2", "theta3"]
+    write_csv(tmp_path / "empty.csv", [])
+    assert (tmp_path / "empty.csv").read_text().strip() == ",".join(CSV_FIELDS)

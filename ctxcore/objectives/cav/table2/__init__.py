@@ -62,6 +62,7 @@ from ctxcore.objectives.cav.table2.figures import (
 from ctxcore.objectives.cav.table2.records import (
     CSV_FIELDS,
     RUNS_FILE,
+    csv_fields,
     read_runs,
     write_csv,
 )
@@ -92,7 +93,7 @@ from ctxcore.objectives.cav.table2.timing import TIMERS, histogram, histogram_qu
 __all__ = [
     "CSV_FIELDS", "META_FILE", "PAPER_RUNS", "PAPER_TABLE", "PAPER_TIMING_MS", "RUNS_FILE",
     "STYLE_TARGETS", "TIMERS", "Controller", "EvalSetup", "LostRuns", "Progress", "RunTask",
-    "Scenario", "default_controllers", "histogram", "histogram_quantiles",
+    "Scenario", "csv_fields", "default_controllers", "histogram", "histogram_quantiles",
     "make_scenarios", "pick_styles", "policy_heatmaps", "read_runs", "refit_policy",
     "render_table", "run_evaluation", "run_one", "scenario_at", "scenario_hash",
     "summarize_table", "timing_summary", "trajectory_figures", "write_csv", "write_report",

@@ -153,7 +153,7 @@ def run_one(setup: EvalSetup, controller: Controller, scenario: Scenario
     rec: dict[str, Any] = {
         "controller": controller.name, "index": scenario.index, "seed": scenario.seed,
         "p1": x0[0], "v1": x0[1], "p2": x0[2], "v2": x0[3],
-        "theta1": scenario.theta[0], "theta2": scenario.theta[1],
+        **{f"theta{k + 1}": t for k, t in enumerate(scenario.theta)},
         **{k: m[k] for k in ("value", "travel_time", "accel_integral", "mean_abs_accel",
                              "min_distance", "g_coll", "safe", "exited", "fallbacks")},
         "steps": int(traj.a.shape[1]),

@@ -95,7 +95,8 @@ def trajectory_figures(setup: EvalSetup, scenarios: Sequence[Scenario], out: Pat
     paths = []
     for k, (style, sc) in enumerate(pick_styles(scenarios)):
         traj, rec = run_one(setup, controller, sc)
-        title = (f"{controller.name}, run {sc.index}: θ = [{sc.theta[0]:.2f}, {sc.theta[1]:.2f}]"
+        theta = ", ".join(f"{t:.2f}" for t in sc.theta)
+        title = (f"{controller.name}, run {sc.index}: θ = [{theta}]"
                  f" ({style.split(' (')[0]}); t_f = {traj.t_f:.2f} s, "
                  f"{'safe' if rec['safe'] else 'UNSAFE'}")
         paths.append(plot_trajectory(traj, out / f"trajectory_{k + 1}.png", title=title))

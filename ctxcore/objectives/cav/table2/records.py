@@ -11,11 +11,20 @@ from pathlib import Path
 from typing import Any
 
 RUNS_FILE = "runs.jsonl"
-#: Per-run fields written to the CSV (the histograms stay in the JSONL).
-CSV_FIELDS = ("controller", "index", "seed", "p1", "v1", "p2", "v2", "theta1", "theta2",
-              "value", "travel_time", "accel_integral", "mean_abs_accel", "min_distance",
-              "g_coll", "safe", "exited", "fallbacks", "steps", "argmax_solves",
-              "argmax_full", "seconds")
+_CSV_HEAD = ("controller", "index", "seed", "p1", "v1", "p2", "v2")
+_CSV_TAIL = ("value", "travel_time", "accel_integral", "mean_abs_accel", "min_distance",
+             "g_coll", "safe", "exited", "fallbacks", "steps", "argmax_solves", "argmax_full",
+             "seconds")
+
+
+def csv_fields(theta_dim: int = 2) -> tuple[str, ...]:
+    """Per-run fields written to the CSV (the histograms stay in the JSONL): ``theta1`` to
+    ``theta{theta_dim}`` after the initial state of the CAV and the HDV."""
+    return (*_CSV_HEAD, *(f"theta{k + 1}" for k in range(theta_dim)), *_CSV_TAIL)
+
+
+#: The CSV fields of the paper's 2-D θ.
+CSV_FIELDS = csv_fields(2)
 
 
 def flatten_record(rec: dict[str, Any]) -> dict[str, float]:
@@ -85,9 +94,12 @@ def append_run(fh: Any, rec: dict[str, Any]) -> None:
 
 
 def write_csv(path: Path, records: Iterable[dict[str, Any]]) -> None:
-    """The per-run CSV (no histograms), rows in controller then index order."""
+    """The per-run CSV (no histograms), rows in the order given (controller then index); the
+    θ columns follow the records' ``theta1..thetaK`` (two when there is none)."""
+    rows = list(records)
+    dim = sum(1 for k in rows[0] if k.startswith("theta") and k[5:].isdigit()) if rows else 2
     with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(CSV_FIELDS), extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=list(csv_fields(dim)), extrasaction="ignore")
         w.writeheader()
-        for rec in records:
+        for rec in rows:
             w.writerow(rec)
