@@ -22,16 +22,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ctxcore.evaluation import (
+from ctxcore.models.surrogate import Surrogate
+from ctxcore.models.surrogate_mean import MeanArgmax
+from ctxcore.objectives.cav import CavParams, run_metrics, simulate
+from ctxcore.objectives.cav.table2 import (
     CSV_FIELDS,
-    MeanArgmax,
     histogram,
     histogram_quantiles,
     make_scenarios,
     scenario_hash,
 )
-from ctxcore.models.surrogate import Surrogate
-from ctxcore.objectives.cav import CavParams, run_metrics, simulate
 from ctxcore.policy import Policy
 from services.cli import app
 from tests.service_fixtures import (  # noqa: F401
@@ -251,7 +251,7 @@ def test_adaptive2_argmax_matches_botorch(study_dir: Path) -> None:
         vals, _ = s.predict(np.array([ours, ref]), theta)
         assert vals[0] >= vals[1] - 1e-6  # as good as BoTorch's multi-start L-BFGS-B
     # reuse rule: an unchanged θ̂ does not re-solve, a moved one does
-    solver.reset(0)
+    solver.reset()
     solver(np.array([0.3, -0.4]))
     solver(np.array([0.3, -0.4 + 5e-4]))
     solver(np.array([0.5, -0.4]))
@@ -322,3 +322,16 @@ def test_timing_histogram_quantiles() -> None:
     assert med == pytest.approx(np.median(vals), rel=0.06)
     assert p99 == pytest.approx(np.quantile(vals, 0.99), rel=0.06)
     assert histogram_quantiles({}, (0.5,)) == [None]
+
+
+def test_csv_columns_follow_the_records_theta(tmp_path: Path) -> None:
+    """``theta1..thetaK`` from the records (the paper's 2-D θ gives ``CSV_FIELDS``)."""
+    from ctxcore.objectives.cav.table2 import csv_fields, write_csv
+
+    assert csv_fields(2) == CSV_FIELDS
+    rec = {k: 0 for k in csv_fields(3)}
+    write_csv(tmp_path / "runs.csv", [rec])
+    assert list(_rows(tmp_path / "runs.csv")[0]) == list(csv_fields(3))
+    assert [k for k in csv_fields(3) if k.startswith("theta")] == ["theta1", "theta2", "theta3"]
+    write_csv(tmp_path / "empty.csv", [])
+    assert (tmp_path / "empty.csv").read_text().strip() == ",".join(CSV_FIELDS)
