@@ -172,6 +172,10 @@ class Executor(ABC):
     def close(self) -> None:
         """Release the workers; pending futures are cancelled."""
 
+    def message_sizes(self) -> list[int]:
+        """Bytes of each batch message sent to remote workers so far (none for local ones)."""
+        return []
+
     def __enter__(self) -> Executor:
         return self
 

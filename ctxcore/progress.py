@@ -11,7 +11,8 @@ log file, CI) it prints a plain line whenever the progress changed, at most ever
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 from ctxcore.rest import ACTIVE_STATUSES, StudyPublic
@@ -87,3 +88,49 @@ def _lines(poll: Callable[[], StudyPublic], console: Console, interval: float,
         if done:
             return st
         time.sleep(interval)
+
+
+@contextmanager
+def counter(total: int, description: str, *, console: Console | None = None,
+            line_every: float = 5.0) -> Iterator[Callable[[int, str], None]]:
+    """Show a count of ``total`` items while the block runs (``ctx evaluate``'s runs): yields
+    ``update(done, info)``. A rich bar with elapsed and remaining time on a terminal; elsewhere
+    a plain line ``DESCRIPTION done/total info`` whenever the count changed, at most every
+    ``line_every`` seconds, and always the first and the last."""
+    from rich.console import Console
+
+    console = console or Console(stderr=True)
+    if console.is_terminal:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
+                   TimeRemainingColumn())
+        with Progress(*columns, console=console) as bar:
+            task = bar.add_task(description, total=total, info="")
+            yield lambda done, info: bar.update(task, completed=done, info=info)
+        return
+    state = {"line": None, "at": -float("inf"), "done": 0, "info": ""}
+
+    def show(force: bool) -> None:
+        line = f"{description} {state['done']}/{total} {state['info']}".rstrip()
+        now = time.monotonic()
+        if line != state["line"] and (force or now - state["at"] >= line_every):
+            console.print(line, markup=False, highlight=False, soft_wrap=True)
+            state["line"], state["at"] = line, now
+
+    def update(done: int, info: str) -> None:
+        state["done"], state["info"] = done, info
+        show(state["line"] is None or done >= total)
+
+    try:
+        yield update
+    finally:
+        show(True)

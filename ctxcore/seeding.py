@@ -13,8 +13,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
-import torch
-from scipy.stats import qmc
 
 
 def derive(seed: int, tag: str, *position: int) -> int:
@@ -34,8 +32,11 @@ def torch_seed(seed: int) -> Iterator[None]:
     """Run a block with torch's global generator seeded, restoring the previous state after.
 
     BoTorch draws its raw samples and fit restarts from torch's global generator; this pins them
-    to a derived seed without leaking state to the caller.
+    to a derived seed without leaking state to the caller. (torch is imported here, not at the
+    top: simulation workers derive seeds and never load torch.)
     """
+    import torch
+
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
@@ -50,5 +51,7 @@ def sobol(dim: int, n: int, seed: int) -> np.ndarray:
     """
     if n <= 0:
         return np.zeros((0, dim))
+    from scipy.stats import qmc  # here: importing scipy.stats costs ~0.4 s a process
+
     engine = qmc.Sobol(dim, scramble=True, rng=np.random.default_rng(seed))
     return engine.random_base2(max(0, math.ceil(math.log2(n))))[:n]

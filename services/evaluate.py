@@ -14,28 +14,17 @@ import os
 import signal
 import threading
 import time
-from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
 from ctxcore.errors import ObjectiveError
 from ctxcore.objectives.cav.params import CavParams
 from ctxcore.objectives.cav.table2 import (
     Controller,
     EvalSetup,
-    LostRuns,
-    RunTask,
     default_controllers,
     make_scenarios,
     policy_heatmaps,
@@ -46,6 +35,7 @@ from ctxcore.objectives.cav.table2 import (
     write_report,
 )
 from ctxcore.policy import Policy
+from ctxcore.progress import counter
 
 
 class EvaluateError(Exception):
@@ -118,69 +108,6 @@ def load_files(policy_path: Path, surrogate_path: Path | None) -> Inputs:
                   str(surrogate_path) if surrogate_path else None)
 
 
-class CeleryRuns:
-    """Sends batches of runs to Celery workers as ``ctx.evaluate_runs`` (a ctxcore-executor
-    look-alike: ``submit`` returns a future resolved by one poller thread)."""
-
-    TASK = "ctx.evaluate_runs"
-
-    def __init__(self, broker_url: str, backend_url: str | None = None, *,
-                 parallelism: int = 4, poll_interval: float = 0.05) -> None:
-        import threading
-
-        from celery import Celery
-
-        self.app = Celery("ctx-evaluate", broker=broker_url, backend=backend_url or broker_url)
-        self.app.conf.update(task_serializer="json", result_serializer="json",
-                             accept_content=["json"], broker_connection_retry_on_startup=True)
-        self.parallelism = parallelism
-        self._poll_interval = poll_interval
-        self._pending: dict[str, tuple[Any, futures.Future[Any]]] = {}
-        self._lock = threading.Lock()
-        self._closed = threading.Event()
-        self._poller = threading.Thread(target=self._poll, name="ctx-evaluate-poller",
-                                        daemon=True)
-        self._poller.start()
-
-    def submit(self, task: RunTask, z: Any, theta: Any, seeds: list[int]) -> futures.Future[Any]:
-        """Send one batch (``seeds`` are scenario indices)."""
-        res = self.app.send_task(self.TASK, args=[task.to_dict(), [int(i) for i in seeds]])
-        fut: futures.Future[Any] = futures.Future()
-        with self._lock:
-            self._pending[res.id] = (res, fut)
-        return fut
-
-    def _poll(self) -> None:
-        while not self._closed.wait(self._poll_interval):
-            with self._lock:
-                items = list(self._pending.items())
-            for tid, (res, fut) in items:
-                try:
-                    if not res.ready():
-                        continue
-                    value = res.get(propagate=False)
-                    if res.failed() or not isinstance(value, dict):
-                        fut.set_exception(LostRuns(f"task {tid} failed: {value!r}"))
-                    elif "error" in value:
-                        fut.set_exception(EvaluateError(f"worker {value.get('worker')}: "
-                                                        f"{value['error']}"))
-                    else:
-                        fut.set_result(value["runs"])
-                    res.forget()
-                except Exception as exc:  # the backend hiccuped: the batch is run again
-                    fut.set_exception(LostRuns(f"task {tid}: {exc}"))
-                with self._lock:
-                    self._pending.pop(tid, None)
-
-    def close(self) -> None:
-        self._closed.set()
-        with self._lock:
-            for res, fut in self._pending.values():
-                res.revoke()
-                fut.cancel()
-            self._pending.clear()
-
-
 class _StopOnCtrlC(threading.Event):
     """While active, the first Ctrl-C only sets the flag (the evaluation loop stops between
     batches, so no KeyboardInterrupt lands inside the process pool's own locking, which can
@@ -213,9 +140,11 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
              console: Console | None = None) -> int:
     """Run (or resume) the evaluation and write the report; returns the exit code.
 
-    ``broker_url``: send the runs to Celery workers (``ctx worker``) instead of a local pool.
+    ``broker_url``: send the runs to Celery workers (``ctx worker``) instead of a local pool;
+    the executor comes from the service's one factory (``build_executor``).
     """
-    from ctxcore.executors import make_executor
+    from services.api.executors import TASK_NAME, build_executor
+    from services.api.settings import Settings
 
     console = console or Console(stderr=True)
     params = CavParams.model_validate(inputs.params).model_dump(mode="json")
@@ -248,23 +177,19 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
                   f"controllers: {', '.join(c.name for c in rows)}")
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # read by the spawned workers: tiny matrices per run
-    executor: Any
+    settings = Settings(broker_url=broker_url or None,
+                        workers=(workers if workers is not None else os.cpu_count() or 1)
+                        if not broker_url else (workers or 4))
+    executor = build_executor(settings)
     if broker_url:
-        console.print(f"sending runs to Celery workers on {broker_url} (task {CeleryRuns.TASK})")
-        executor = CeleryRuns(broker_url, parallelism=workers or 4)
-    else:
-        executor = make_executor(workers)
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn())
+        console.print(f"sending runs to Celery workers on {broker_url} (task {TASK_NAME})")
     t0 = time.perf_counter()
     stop = _StopOnCtrlC()
     try:
-        with stop, Progress(*columns, console=console) as bar:
-            task = bar.add_task("runs", total=runs * len(rows), info="")
+        with stop, counter(runs * len(rows), "runs", console=console) as show:
 
             def on_progress(p: Any) -> None:
-                bar.update(task, completed=p.done,
-                           info=f"new {p.new}, stored before {p.skipped}")
+                show(p.done, f"new {p.new}, stored before {p.skipped}")
 
             records = run_evaluation(setup, rows, runs, out, executor=executor,
                                      batch_size=batch_size, max_new_runs=max_new_runs,
@@ -276,6 +201,10 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
         stop.set()
     finally:
         executor.close()
+    sizes = executor.message_sizes()
+    if sizes:
+        console.print(f"{len(sizes)} tasks sent, largest {max(sizes)} bytes (median "
+                      f"{sorted(sizes)[len(sizes) // 2]})")
     if stop.is_set():
         console.print(f"[yellow]interrupted[/]: finished runs are stored in {out}; the same "
                       "command resumes")

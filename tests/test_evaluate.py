@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import time
@@ -283,7 +284,8 @@ def test_study_from_the_store_and_missing_surrogate(evaluated: tuple[Path, str],
 
 def test_runs_on_celery_workers_equal_local_runs(evaluated: tuple[Path, str], study_dir: Path,
                                                 tmp_path: Path) -> None:
-    """With CTX_BROKER_URL set the runs go to a real ``ctx worker`` (task ctx.evaluate_runs)."""
+    """With CTX_BROKER_URL set the runs go to a real ``ctx worker`` (task ctx.run_batch), each
+    task carrying the shared setup's key, not the policy and surrogate (under 2 KB)."""
     require_service("Redis", REDIS_HOST, REDIS_PORT)
     import redis
 
@@ -307,8 +309,10 @@ def test_runs_on_celery_workers_equal_local_runs(evaluated: tuple[Path, str], st
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(15)
     assert code == 0, text
-    assert "ctx.evaluate_runs" in " ".join(text.split())
-    assert b"ctx.evaluate_runs" in log.read_bytes()
+    flat = " ".join(text.split())
+    assert "ctx.run_batch" in flat and b"ctx.run_batch" in log.read_bytes()
+    sent = re.search(r"(\d+) tasks sent, largest (\d+) bytes", flat)
+    assert sent and int(sent[1]) == 2 and int(sent[2]) < 2048, flat  # 2 controllers × 1 batch
     out, _ = evaluated
     ref = {(r["controller"], r["index"]): r for r in _rows(out / "runs.csv")}
     for r in _rows(tmp_path / "c" / "runs.csv"):

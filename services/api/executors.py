@@ -103,7 +103,12 @@ class CeleryExecutor(Executor):
         self._requests: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
         self._closed = threading.Event()
         self._waiter: threading.Thread | None = None
-        self.sent_bytes: list[int] = []  #: JSON size of each task's arguments (for benches)
+        #: Size in bytes of each task message this executor published (its JSON body plus its
+        #: headers, as Celery's ``before_task_publish`` signal sees them).
+        self.sent_bytes: list[int] = []
+        from celery.signals import before_task_publish
+
+        before_task_publish.connect(self._measure, weak=False)
 
     # -- the contract ------------------------------------------------------------------------
     def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
@@ -127,10 +132,21 @@ class CeleryExecutor(Executor):
                 raise ExecutorUnavailable(f"broker unreachable: {type(exc).__name__}: {exc}") \
                     from None
             raise
-        self.sent_bytes.append(len(json.dumps(args)))
         fut.add_done_callback(lambda f, t=task_id: f.cancelled() and self._requests.put(
             ("revoke", t)))
         return fut
+
+    def message_sizes(self) -> list[int]:
+        return list(self.sent_bytes)
+
+    def _measure(self, sender: str | None = None, body: Any = None,
+                 headers: dict[str, Any] | None = None, **_: Any) -> None:
+        task_id = (headers or {}).get("id")
+        with self._lock:
+            ours = sender == TASK_NAME and task_id in self._pending
+        if ours:
+            self.sent_bytes.append(len(json.dumps(body, default=str))
+                                   + len(json.dumps(headers, default=str)))
 
     def share(self, payload: Any) -> str:
         key, text = shared.encode(payload)
@@ -149,6 +165,9 @@ class CeleryExecutor(Executor):
         return "ok"
 
     def close(self) -> None:
+        from celery.signals import before_task_publish
+
+        before_task_publish.disconnect(self._measure)
         self._closed.set()
         with self._lock:
             pending = list(self._pending.items())

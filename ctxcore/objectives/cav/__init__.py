@@ -46,3 +46,8 @@ class CavObjective:
 def make(**params: Any) -> CavObjective:
     """Build the ``cav_intersection`` objective from :class:`CavParams` fields."""
     return CavObjective(CavParams.model_validate(params))
+
+
+# Registers ``cav_table2_run``, one run of ``ctx evaluate``'s Table II protocol (last: it
+# imports this package's modules).
+from ctxcore.objectives.cav.table2 import runner as _table2_runner  # noqa: E402, F401

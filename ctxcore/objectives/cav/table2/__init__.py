@@ -77,9 +77,9 @@ from ctxcore.objectives.cav.table2.report import (
 )
 from ctxcore.objectives.cav.table2.runner import (
     META_FILE,
-    LostRuns,
+    OBJECTIVE,
     Progress,
-    RunTask,
+    Table2Run,
     run_evaluation,
 )
 from ctxcore.objectives.cav.table2.scenarios import (
@@ -92,7 +92,7 @@ from ctxcore.objectives.cav.table2.timing import TIMERS, histogram, histogram_qu
 
 __all__ = [
     "CSV_FIELDS", "META_FILE", "PAPER_RUNS", "PAPER_TABLE", "PAPER_TIMING_MS", "RUNS_FILE",
-    "STYLE_TARGETS", "TIMERS", "Controller", "EvalSetup", "LostRuns", "Progress", "RunTask",
+    "OBJECTIVE", "STYLE_TARGETS", "TIMERS", "Controller", "EvalSetup", "Progress", "Table2Run",
     "Scenario", "csv_fields", "default_controllers", "histogram", "histogram_quantiles",
     "make_scenarios", "pick_styles", "policy_heatmaps", "read_runs", "refit_policy",
     "render_table", "run_evaluation", "run_one", "scenario_at", "scenario_hash",

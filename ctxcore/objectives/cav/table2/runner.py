@@ -1,19 +1,32 @@
-"""The evaluation loop: every missing run on an executor, each stored as it arrives
-(resumable), and the task an executor runs."""
+"""The evaluation loop: every missing run through ctxcore's batch runner, each stored in
+``runs.jsonl`` as it arrives (resumable), and the registered objective a worker runs.
+
+A Table II run is an ordinary objective call ``f(z, θ, seed)`` of :class:`Table2Run`: ``θ`` is
+the HDV's true weights and ``seed`` the scenario's simulation seed (its initial state is
+``initial_state(params, seed)``), so a batch carries each scenario as what it is. The setup the
+runs share (the policy, the surrogate, the CAV params) reaches the workers once, by key
+(:meth:`ctxcore.executors.Executor.share`); a task carries that key and a controller name.
+"""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Mapping, Sequence
-from concurrent import futures
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import BaseModel, Field
 
-from ctxcore.objectives.cav.table2.controllers import Controller, EvalSetup, run_one
+from ctxcore.errors import ObjectiveError
+from ctxcore.executors import Batch, BatchOutcome, Executor, InProcessExecutor, Run
+from ctxcore.objectives.cav.table2.controllers import (
+    Controller,
+    EvalSetup,
+    default_controllers,
+    run_one,
+)
 from ctxcore.objectives.cav.table2.records import (
     RUNS_FILE,
     append_run,
@@ -22,44 +35,55 @@ from ctxcore.objectives.cav.table2.records import (
     read_runs,
     unflatten_record,
 )
+from ctxcore.objectives.cav.table2.scenarios import Scenario
+from ctxcore.objectives.registry import ObjectiveHandle, register
+from ctxcore.runner import BatchRunner, Job, RunFailed
 
 META_FILE = "meta.json"
+#: The registered name of one Table II run (imported by ``ctxcore.objectives.cav``).
+OBJECTIVE = "cav_table2_run"
+CONTROLLERS = {c.name: c for c in default_controllers(with_surrogate=True)}
+
+
+class Table2RunParams(BaseModel):
+    """The params of :data:`OBJECTIVE`: a shared setup's key and a controller of the table."""
+
+    setup: str = Field(pattern=r"^[0-9a-f]{20}$", description="key of the shared EvalSetup")
+    controller: Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
-class RunTask:
-    """A picklable ``f(z, theta, index)`` for ctxcore's executors: one run of one controller.
-
-    The executor's ``seed`` is the scenario index; ``z`` and ``theta`` are ignored (the scenario
-    holds θ, the controller z). Returns the run's record flattened to floats.
-    """
+class Table2Run:
+    """``f(z, θ, seed)``: one closed-loop run of ``controller`` with the HDV's true weights
+    ``θ`` from the initial state of simulation seed ``seed``; ``z`` is unused (the controller
+    picks it). Returns the run's record flattened to floats (without its scenario index, which
+    only the caller knows)."""
 
     setup: EvalSetup
     controller: Controller
 
     def __call__(self, z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
-        _, rec = run_one(self.setup, self.controller, self.setup.scenario(int(seed)))
+        scenario = Scenario.of_seed(int(seed), tuple(map(float, theta)), self.setup.cav_params)
+        _, rec = run_one(self.setup, self.controller, scenario)
+        del rec["index"]
         return flatten_record(rec)
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able form (a Celery task's arguments)."""
-        return {"setup": asdict(self.setup), "controller": asdict(self.controller)}
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> RunTask:
-        c = dict(d["controller"])
-        if c.get("z") is not None:
-            c["z"] = tuple(float(v) for v in c["z"])
-        return cls(EvalSetup(**d["setup"]), Controller(**c))
+@register(OBJECTIVE, params_model=Table2RunParams,
+          description="one run of ctx evaluate's Table II protocol (a shared setup, a controller)")
+def make_table2_run(setup: str, controller: str) -> Table2Run:
+    """The registered factory: the setup from its shared key (:func:`ctxcore.shared.load`)."""
+    from ctxcore import shared
 
-    def run_many(self, indices: Sequence[int]) -> list[dict[str, float]]:
-        """The flat records of scenarios ``indices``, in order (one worker task)."""
-        return [self(np.zeros(0), np.zeros(0), int(i)) for i in indices]
+    payload = shared.load(setup)
+    return Table2Run(EvalSetup(**payload), CONTROLLERS[controller])
 
 
-class LostRuns(RuntimeError):
-    """An executor lost a batch of runs through no fault of theirs (a worker died); the batch
-    is submitted again (at most 3 attempts)."""
+def setup_payload(setup: EvalSetup) -> dict[str, Any]:
+    """What :meth:`Executor.share` sends of a setup (its key is recomputed on the worker)."""
+    d = asdict(setup)
+    del d["key"]
+    return d
 
 
 @dataclass
@@ -72,24 +96,54 @@ class Progress:
     skipped: int
 
 
+class _JsonlSink:
+    """The batch runner's sink: each run's record appended to ``runs.jsonl`` (flushed and
+    fsynced) and kept by ``(controller, index)``; attempts are counted here."""
+
+    def __init__(self, fh: Any, records: dict[tuple[str, int], dict[str, Any]],
+                 on_stored: Callable[[int], None]) -> None:
+        self.fh, self.records, self.on_stored = fh, records, on_stored
+        self.attempts: dict[tuple[str, tuple[int, ...]], int] = {}
+
+    def dispatched(self, key: tuple[str, tuple[int, ...]], counted: bool) -> int:
+        self.attempts[key] = max(1, self.attempts.get(key, 0) + int(counted))
+        return self.attempts[key]
+
+    def stored(self, key: tuple[str, tuple[int, ...]], outcome: BatchOutcome) -> None:
+        name, indices = key
+        new = 0
+        for i, flat in zip(indices, outcome.runs, strict=True):
+            if (name, i) in self.records:
+                continue
+            rec = unflatten_record({**flat, "index": float(i)}, name)
+            self.records[(name, i)] = rec
+            append_run(self.fh, rec)
+            new += 1
+        self.on_stored(new)
+
+    def attempt_failed(self, key: tuple[str, tuple[int, ...]], attempt: int, reason: str) -> None:
+        """Logged by the runner; nothing to keep."""
+
+
 def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, out: Path, *,
-                   executor: Any = None, batch_size: int = 2, max_new_runs: int | None = None,
+                   executor: Executor | None = None, batch_size: int = 2,
+                   max_new_runs: int | None = None,
                    on_progress: Callable[[Progress], None] | None = None,
                    meta: Mapping[str, Any] | None = None,
-                   should_stop: Callable[[], bool] | None = None,
+                   should_stop: Callable[[], bool] | None = None, attempts: int = 3,
                    ) -> dict[tuple[str, int], dict[str, Any]]:
     """Run every missing ``(controller, index < n)`` and append its record to ``runs.jsonl``.
 
     ``executor``: a ctxcore :class:`~ctxcore.executors.Executor` (default in-process). Work is
     ordered scenario-major (a block of ``batch_size`` scenarios for every controller, then the
-    next block) so that a partial evaluation covers every controller evenly. Stops after
-    ``max_new_runs`` new runs, or once ``should_stop()`` is true (checked between batches;
-    the batches in flight are dropped, stored runs are kept). ``meta`` is stored in
-    ``meta.json`` on the first call and must match on a resume (same scenarios and models),
-    else ``ValueError``.
+    next block) so that a partial evaluation covers every controller evenly, at most twice the
+    executor's parallelism in flight. Failures follow the batch runner's rule
+    (:mod:`ctxcore.runner`, ``attempts`` per batch); a batch that fails on every attempt raises
+    :class:`~ctxcore.errors.ObjectiveError` with the reason (stored runs are kept). Stops after
+    ``max_new_runs`` new runs, or once ``should_stop()`` is true (the batches in flight are
+    dropped, stored runs are kept). ``meta`` is stored in ``meta.json`` on the first call and
+    must match on a resume (same scenarios and models), else ``ValueError``.
     """
-    from ctxcore.executors import InProcessExecutor
-
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / META_FILE
     if meta is not None:
@@ -120,46 +174,33 @@ def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, 
         todo = capped
     total = n * len(controllers)
     skipped = sum(1 for c in controllers for i in range(n) if (c.name, i) in records)
-    new = 0
     ex = executor or InProcessExecutor()
-    width = max(1, 2 * getattr(ex, "parallelism", 1))
-    tasks = {c.name: RunTask(setup, c) for c in controllers}
-    queue = list(reversed(todo))
-    pending: dict[futures.Future[Any], tuple[Controller, list[int]]] = {}
-    lost: dict[tuple[str, int], int] = {}
+    key = ex.share(setup_payload(setup)) if todo else ""
+    jobs = []
+    for c, idx in todo:
+        handle = ObjectiveHandle(OBJECTIVE, {"setup": key, "controller": c.name})
+        z = tuple(c.z or ())
+        runs = []
+        for i in idx:
+            s = setup.scenario(i)
+            runs.append(Run(z, s.theta, s.seed))
+        jobs.append(Job((c.name, tuple(idx)), Batch(handle, tuple(runs))))
+    new = 0
 
-    def submit(c: Controller, idx: list[int]) -> None:
-        z = list(c.z) if c.z is not None else [0.0, 0.0]
-        pending[ex.submit(tasks[c.name], z, [0.0, 0.0], idx)] = (c, idx)
+    def stored(k: int) -> None:
+        nonlocal new
+        new += k
+        if on_progress:
+            on_progress(Progress(skipped + new, total, new, skipped))
 
     if on_progress:
         on_progress(Progress(skipped, total, 0, skipped))
+    runner = BatchRunner(ex, attempts=attempts, window=max(1, 2 * ex.parallelism),
+                         should_stop=should_stop)
     with runs_path.open("a") as fh:
         try:
-            while queue or pending:
-                if should_stop is not None and should_stop():
-                    break
-                while queue and len(pending) < width:
-                    submit(*queue.pop())
-                done, _ = futures.wait(pending, return_when=futures.FIRST_COMPLETED)
-                for fut in done:
-                    c, idx = pending.pop(fut)
-                    try:
-                        results = fut.result()
-                    except (BrokenProcessPool, LostRuns):  # a dead worker: run them again
-                        lost[(c.name, idx[0])] = lost.get((c.name, idx[0]), 0) + 1
-                        if lost[(c.name, idx[0])] >= 3:
-                            raise
-                        queue.append((c, idx))
-                        continue
-                    for i, flat in zip(idx, results, strict=True):
-                        rec = unflatten_record(flat, c.name)
-                        records[(c.name, i)] = rec
-                        append_run(fh, rec)
-                        new += 1
-                    if on_progress:
-                        on_progress(Progress(skipped + new, total, new, skipped))
-        finally:
-            for fut in pending:
-                fut.cancel()
+            runner.run(jobs, _JsonlSink(fh, records, stored))
+        except RunFailed as exc:
+            raise ObjectiveError(f"{exc.key[0]} runs {list(exc.key[1])}: batch failed "
+                                 f"{exc.attempts} times; last: {exc.reason}") from None
     return records

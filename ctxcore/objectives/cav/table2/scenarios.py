@@ -23,16 +23,23 @@ class Scenario:
     state0: tuple[float, ...]
     theta: tuple[float, ...]
 
+    @classmethod
+    def of_seed(cls, seed: int, theta: tuple[float, ...], params: CavParams,
+                index: int = -1) -> Scenario:
+        """The scenario of simulation seed ``seed`` and true θ: what a worker rebuilds from a
+        run's ``(θ, seed)`` (the initial state is a function of the seed alone)."""
+        x0 = initial_state(params.model_copy(update={"initial": "random"}), seed)
+        return cls(int(index), int(seed), tuple(map(float, x0)), tuple(map(float, theta)))
+
 
 def scenario_at(index: int, seed: int, params: CavParams,
                 theta_low: Sequence[float] = (-2.0, -2.0),
                 theta_high: Sequence[float] = (2.0, 2.0)) -> Scenario:
     """Scenario ``index`` of the evaluation seeded ``seed`` (package docstring)."""
     sim_seed = derive(seed, "evaluate-scenario", index)
-    x0 = initial_state(params.model_copy(update={"initial": "random"}), sim_seed)
     rng = np.random.default_rng(derive(seed, "evaluate-theta", index))
     theta = rng.uniform(np.asarray(theta_low, float), np.asarray(theta_high, float))
-    return Scenario(int(index), int(sim_seed), tuple(map(float, x0)), tuple(map(float, theta)))
+    return Scenario.of_seed(sim_seed, tuple(map(float, theta)), params, index)
 
 
 def make_scenarios(n: int, seed: int, params: CavParams,
