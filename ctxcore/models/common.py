@@ -6,12 +6,14 @@ import os
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import partial
 from typing import Any
 
 import gpytorch
 import torch
 from botorch.exceptions.warnings import OptimizationWarning
 from botorch.fit import fit_gpytorch_mll
+from botorch.optim.fit import fit_gpytorch_mll_torch
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.warnings import NumericalWarning
 
@@ -103,30 +105,19 @@ def fit_exact(model: torch.nn.Module, seed: int, maxiter: int = 200) -> None:
 
 
 def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
-    """Fit every parameter (network weights included) with Adam on the exact marginal likelihood."""
+    """Fit every parameter (network weights included) with Adam on the exact marginal likelihood.
+
+    BoTorch's ``fit_gpytorch_mll_torch`` runs exactly ``steps`` Adam steps (no early stop: its
+    default ``ExpMAStoppingCriterion`` would make the step count depend on the data) and
+    clamps each constrained parameter into its bounds after every step, so a noise whose
+    constraint has no transform cannot step below its floor.
+    """
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
-    model.train()
+    mll.train()
     with torch_seed(seed), exact():
-        opt = torch.optim.Adam(model.parameters(), lr=lr)
-        train_x = model.train_inputs[0]
-        train_y = model.train_targets
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = -mll(model(train_x), train_y).sum()
-            loss.backward()
-            opt.step()
-            _project_onto_constraints(model)
+        fit_gpytorch_mll_torch(mll, step_limit=steps, stopping_criterion=None,
+                               optimizer=partial(torch.optim.Adam, lr=lr))
     model.eval()
-
-
-def _project_onto_constraints(model: torch.nn.Module) -> None:
-    """Clamp parameters whose constraint has no transform (BoTorch bounds them in L-BFGS-B;
-    Adam needs the projection, or a noise could step below zero)."""
-    with torch.no_grad():
-        for _, param, constraint in model.named_parameters_and_constraints():
-            if constraint is not None and not constraint.enforced:
-                param.clamp_(min=float(constraint.lower_bound.min()),
-                             max=float(constraint.upper_bound.max()))
 
 
 class HyperparameterBacked:
