@@ -53,8 +53,10 @@ def worker(concurrency: int = typer.Option(None, "-c", "--concurrency",
     """Run a Celery worker on CTX_BROKER_URL (stateless: broker only, no database)."""
     import os
 
-    if not os.environ.get("CTX_BROKER_URL"):
-        typer.echo("CTX_BROKER_URL is not set; using redis://127.0.0.1:6379/0", err=True)
+    from services.api.settings import DEFAULT_BROKER_URL, Settings
+
+    if not Settings().broker_url:
+        typer.echo(f"CTX_BROKER_URL is not set; using {DEFAULT_BROKER_URL}", err=True)
     from services.worker.celery_app import app as celery_app
 
     argv = ["worker", "--loglevel", loglevel, "--pool", "prefork",

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from ctxcore import config
 from ctxcore.objectives.cav import CavParams, run_metrics, simulate
 from ctxcore.objectives.cav import fast as fastmod
 from ctxcore.objectives.cav.hdv import hdv_action
@@ -12,12 +13,8 @@ from ctxcore.objectives.cav.mpc import CavMPC, get_solvers
 @pytest.fixture(scope="module", autouse=True)
 def _build_cache(tmp_path_factory):
     """Build the compiled solver once per session in a temporary cache directory."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv("CTX_CACHE_DIR", str(tmp_path_factory.mktemp("ctx-cache")))
-    mp.setenv("CTX_CAV_FAST", "1")
-    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
-    yield entry
-    mp.undo()
+    with config.override(cache_dir=tmp_path_factory.mktemp("ctx-cache"), cav_fast=True):
+        yield get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
 
 
 def test_fast_solver_is_available(_build_cache):
@@ -59,15 +56,15 @@ def test_same_inputs_on_closed_loop_states():
     assert compared >= 100 and fast_steps >= compared // 2  # the fast path did most steps
 
 
-def test_same_metrics_on_seeded_runs(monkeypatch):
+def test_same_metrics_on_seeded_runs():
     params = CavParams()
     rng = np.random.default_rng(0)
     for seed in range(10):
         z, theta = rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2)
-        monkeypatch.setenv("CTX_CAV_FAST", "1")
-        mf = run_metrics(simulate(params, z, theta, seed), params)
-        monkeypatch.setenv("CTX_CAV_FAST", "0")
-        mp = run_metrics(simulate(params, z, theta, seed), params)
+        with config.override(cav_fast=True):
+            mf = run_metrics(simulate(params, z, theta, seed), params)
+        with config.override(cav_fast=False):
+            mp = run_metrics(simulate(params, z, theta, seed), params)
         for key in ("travel_time", "accel_integral"):
             assert mf[key] == pytest.approx(mp[key], rel=1e-3)
         assert mf["safe"] == mp["safe"]
@@ -91,10 +88,9 @@ def test_kkt_check_rejects_a_wrong_point():
 def test_compile_failure_falls_back_with_one_warning(monkeypatch, tmp_path):
     monkeypatch.setattr(fastmod, "CFLAGS", ["-O2", "-fPIC", "-shared", "--no-such-flag"])
     monkeypatch.setattr(fastmod, "_WARNED", set())
-    monkeypatch.setenv("CTX_CACHE_DIR", str(tmp_path))
     from ctxcore.objectives.cav.mpc import _nlp
     nlp = _nlp(3, 0.2, 0.5, 1e-6, 0.2, slack=False)
-    with pytest.warns(RuntimeWarning, match="uncompiled"):
+    with config.override(cache_dir=tmp_path), pytest.warns(RuntimeWarning, match="uncompiled"):
         solver, kind = fastmod.fast_solver(nlp, 3, 0.2)
     assert kind == "sqp"
     assert not list(tmp_path.rglob("*.so"))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,6 +16,7 @@ from botorch.optim.fit import fit_gpytorch_mll_torch
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.warnings import NumericalWarning
 
+from ctxcore.config import settings
 from ctxcore.seeding import torch_seed
 
 DTYPE = torch.float64
@@ -26,13 +26,8 @@ Params = dict[str, Any]
 
 
 def torch_threads() -> int:
-    """Intra-op threads for model work: ``CTX_TORCH_THREADS``, default 1.
-
-    Our matrices are small (at most a few thousand rows); with several threads torch spends more
-    time synchronizing than computing, and far more when simulation workers share the cores
-    (a 30-point DKL fit measured 1.7 s on one thread against 8.5 s on two, beside one busy core).
-    """
-    return max(1, int(os.environ.get("CTX_TORCH_THREADS", "1")))
+    """Intra-op threads for model work: ``CoreSettings.torch_threads`` (``CTX_TORCH_THREADS``)."""
+    return max(1, settings().torch_threads)
 
 
 @contextmanager

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from pydantic import Field, SecretStr, field_validator
+from pydantic_core import PydanticUseDefault
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: The broker a Celery worker connects to when ``CTX_BROKER_URL`` is unset.
+DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
 
 
 class Settings(BaseSettings):
@@ -16,6 +20,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CTX_", extra="ignore")
 
     database_url: str = "sqlite:///ctx.db"
+    #: Celery broker; unset: the service runs batches in a local process pool, and a worker
+    #: (``ctx worker``) connects to :data:`DEFAULT_BROKER_URL`.
     broker_url: str | None = None
     #: Celery result backend; defaults to the broker URL (Redis).
     result_backend: str | None = None
@@ -41,6 +47,12 @@ class Settings(BaseSettings):
     batch_timeout: float | None = Field(default=None, gt=0, le=7 * 24 * 3600)
     #: Seconds added to ``batch_timeout`` for the hard limits (the task's ``time_limit``, the wait).
     batch_timeout_grace: float = Field(default=5.0, ge=0, le=3600)
+    #: Worker side: seconds an unacknowledged batch stays invisible before Redis redelivers it
+    #: to another worker (default 6 h). Keep it above the longest batch (and above
+    #: ``batch_timeout``), or a slow batch runs twice. A batch whose worker *process* died is
+    #: requeued at once (``task_reject_on_worker_lost``); one whose whole worker host vanished
+    #: waits for this timeout.
+    visibility_timeout: float = Field(default=6 * 3600, gt=0)
     #: Largest request body accepted (bytes); a larger one gets 413.
     max_body_bytes: int = Field(default=1 << 20, ge=1024, le=1 << 30)
     #: Comma-separated module prefixes from which ``objective.name = "module:callable"`` is
@@ -71,3 +83,10 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_is_unset(cls, v: object) -> object:
         return None if v == "" else v
+
+    @field_validator("visibility_timeout", mode="before")
+    @classmethod
+    def _empty_is_default(cls, v: object) -> object:
+        if v == "":
+            raise PydanticUseDefault()
+        return v

@@ -2,7 +2,8 @@
 
 Run with ``ctx worker -c N`` or ``celery -A services.worker.celery_app worker``. The broker is
 ``CTX_BROKER_URL`` (default ``redis://127.0.0.1:6379/0``), the result backend
-``CTX_RESULT_BACKEND`` (default: the broker URL, Redis).
+``CTX_RESULT_BACKEND`` (default: the broker URL, Redis), both read through
+:class:`services.api.settings.Settings` like ``CTX_VISIBILITY_TIMEOUT``.
 
 Delivery: tasks are acknowledged late and rejected when their worker process is lost, so a
 killed worker's batch is redelivered; that is safe because the orchestrator stores a batch result
@@ -13,19 +14,16 @@ while still running.
 
 from __future__ import annotations
 
-import os
-
 from celery import Celery
 
-#: Seconds an unacknowledged batch stays invisible before Redis redelivers it to another worker
-#: (``CTX_VISIBILITY_TIMEOUT``, default 6 h): keep it above the longest batch (and above
-#: ``CTX_BATCH_TIMEOUT``), or a slow batch runs twice. A batch whose worker *process* died is
-#: requeued at once (``task_reject_on_worker_lost``); one whose whole worker host vanished waits
-#: for this timeout.
-VISIBILITY_TIMEOUT = float(os.environ.get("CTX_VISIBILITY_TIMEOUT") or 6 * 3600)
+from services.api.settings import DEFAULT_BROKER_URL, Settings
 
-broker_url = os.environ.get("CTX_BROKER_URL") or "redis://127.0.0.1:6379/0"
-result_backend = os.environ.get("CTX_RESULT_BACKEND") or broker_url
+_settings = Settings()
+#: ``Settings.visibility_timeout`` (``CTX_VISIBILITY_TIMEOUT``, default 6 h).
+VISIBILITY_TIMEOUT = _settings.visibility_timeout
+
+broker_url = _settings.broker_url or DEFAULT_BROKER_URL
+result_backend = _settings.result_backend or broker_url
 
 app = Celery("ctx", broker=broker_url, backend=result_backend, include=["services.worker.tasks"])
 app.conf.update(

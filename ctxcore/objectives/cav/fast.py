@@ -41,6 +41,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ctxcore.config import settings
+
 KKT_TOL = 1e-6
 SQP_OPTS: dict[str, Any] = {"tol_pr": 1e-9, "tol_du": 1e-9, "max_iter": 20,
                             "min_step_size": 1e-14}
@@ -55,14 +57,13 @@ def _warn_once(msg: str) -> None:
 
 
 def fast_enabled() -> bool:
-    """The SQP path is on unless ``CTX_CAV_FAST=0``."""
-    return os.environ.get("CTX_CAV_FAST", "1") != "0"
+    """The SQP path is on unless ``CTX_CAV_FAST=0`` (``CoreSettings.cav_fast``)."""
+    return settings().cav_fast
 
 
 def cache_dir() -> Path:
     """Per-user build cache: ``$CTX_CACHE_DIR/cav`` or ``~/.cache/ctx/cav``."""
-    base = os.environ.get("CTX_CACHE_DIR")
-    root = Path(base) if base else Path.home() / ".cache" / "ctx"
+    root = settings().cache_dir or Path.home() / ".cache" / "ctx"
     return root / "cav"
 
 
@@ -220,7 +221,7 @@ def fast_solver(nlp: dict[str, Any], horizon: int, dt: float,
     else:
         step = checked_step(build_sqp(augmented_nlp(nlp), "cav_mpc_aug"), nlp, horizon, dt,
                             "cav_mpc_aug_step", penalty)
-    if os.environ.get("CTX_CAV_COMPILE", "1") == "0":
+    if not settings().cav_compile:
         return step, "sqp"
     try:
         return compile_solver(step), "compiled"
