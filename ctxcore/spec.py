@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -23,6 +25,8 @@ MAX_OUTER_ITERATIONS = 500
 MAX_INNER_ITERATIONS = 500
 MAX_SIMULATIONS = 100_000
 MAX_SURROGATE_POINTS = 5_000
+
+T = TypeVar("T")
 
 
 class _Model(BaseModel):
@@ -288,6 +292,18 @@ class StudySpec(_Model):
         """+1 to maximize, −1 to minimize: the internal models always maximize ``sign·J``."""
         return 1.0 if self.sense == "maximize" else -1.0
 
+    def best(self, items: Iterable[T],
+             key: Callable[[T], float | None] = attrgetter("value")) -> T | None:
+        """The item of ``items`` whose ``key`` (default: its ``value``) is best under ``sense``,
+        the first of equals; items whose ``key`` is None are skipped; None when none is left.
+
+        ``spec.best(evaluations)`` is the best evaluation, ``spec.best(values, key=lambda v:
+        v)`` the best of plain values."""
+        scored = [(k, item) for item in items if (k := key(item)) is not None]
+        if not scored:
+            return None
+        return max(scored, key=lambda pair: self.sign * pair[0])[1]
+
     def inner_total(self, outer: int) -> int:
         """Evaluations in the inner loop of outer iteration ``outer``: its acquisition steps
         and confirmations, plus the Sobol points of the first context."""
@@ -300,6 +316,14 @@ class StudySpec(_Model):
         acquisition step and confirmation."""
         return self.inner.initial + self.outer.iterations * (self.inner.iterations +
                                                               self.inner.confirm)
+
+    @classmethod
+    def budget_of(cls, data: dict[str, Any]) -> StudySpec:
+        """A spec holding only the validated ``outer`` and ``inner`` of the stored spec ``data``:
+        enough for :meth:`inner_total` and :attr:`total_evaluations`, without validating the
+        objective (which imports its module)."""
+        return cls.model_construct(outer=OuterSpec.model_validate(data.get("outer", {})),
+                                   inner=InnerSpec.model_validate(data.get("inner", {})))
 
     @classmethod
     def parse(cls, data: Any) -> StudySpec:

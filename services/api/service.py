@@ -29,16 +29,15 @@ from services.api.store import Store
 def study_public(row: StudyRow) -> schemas.StudyPublic:
     """The public view of a study row, with its progress."""
     spec = row.spec
-    outer_total = int(spec["outer"]["iterations"])
-    # the stored spec's own counts (StudySpec.inner_total/total_evaluations without
-    # re-validating it, which would import the objective's module on every listing)
-    inner_n0 = int(spec["inner"]["initial"])
-    inner_k = int(spec["inner"]["iterations"]) + int(spec["inner"].get("confirm", 0))
+    # the stored spec's loop counts, without re-validating all of it (which would import the
+    # objective's module on every listing)
+    budget = StudySpec.budget_of(spec)
+    outer_total = budget.outer.iterations
     j = min(row.current_outer, outer_total - 1)
     complete = row.current_outer >= outer_total
-    inner_total = inner_k + (inner_n0 if j == 0 else 0)
+    inner_total = budget.inner_total(j)
     sims = int(spec["objective"]["simulations"])
-    evaluations_total = inner_n0 + outer_total * inner_k
+    evaluations_total = budget.total_evaluations
     progress = schemas.Progress(
         outer=j + 1, outer_total=outer_total,
         inner=inner_total if complete else row.current_inner, inner_total=inner_total,
@@ -169,9 +168,7 @@ class StudyService:
     def summary(self, study_id: str) -> schemas.StudySummary:
         """Status, progress, the best evaluation by the spec's sense, solutions and duration."""
         st = self.get(study_id)
-        sign = StudySpec.model_validate(st.spec).sign
-        done = [e for e in self.all_evaluations(study_id) if e.value is not None]
-        best = max(done, key=lambda e: sign * e.value) if done else None  # type: ignore[operator]
+        best = StudySpec.model_validate(st.spec).best(self.all_evaluations(study_id))
         seconds = ((st.finished_at - st.started_at).total_seconds()
                    if st.finished_at and st.started_at else None)
         return schemas.StudySummary(
