@@ -35,10 +35,9 @@ def best_observed_policy(directory: Path) -> tuple[dict, list[dict]]:
                           dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr)
     table = []
     for j in range(spec.outer.iterations):
-        here = [r for r in rows if r.outer == j and r.value is not None]
-        if not here:
+        best = spec.best(r for r in rows if r.outer == j)
+        if best is None:
             continue
-        best = max(here, key=lambda r: spec.sign * r.value)  # sign: −1 when minimizing
         model.add(np.asarray(best.theta, float), np.asarray(best.z, float))
         table.append({"outer": j, "theta": best.theta, "z": best.z, "value": best.value})
     with exact():

@@ -20,7 +20,8 @@ if TYPE_CHECKING:
     from rich.console import Console
 
 
-def _best(st: StudyPublic) -> str:
+def _best_text(st: StudyPublic) -> str:
+    """The study's best value so far, for display."""
     return "–" if st.best_value is None else f"{st.best_value:.4g}"
 
 
@@ -29,7 +30,7 @@ def describe(st: StudyPublic) -> str:
     p = st.progress
     return (f"{st.name} {st.status} outer {p.outer}/{p.outer_total} inner "
             f"{p.inner}/{p.inner_total} evaluations {p.evaluations}/{p.evaluations_total} "
-            f"runs {p.simulations}/{p.simulations_total} best {_best(st)}")
+            f"runs {p.simulations}/{p.simulations_total} best {_best_text(st)}")
 
 
 def follow(poll: Callable[[], StudyPublic], *, console: Console | None = None,
@@ -49,14 +50,14 @@ def _bar(poll: Callable[[], StudyPublic], console: Console, interval: float) -> 
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
-        Progress,
         TextColumn,
         TimeElapsedColumn,
     )
+    from rich.progress import Progress as RichProgress  # not ctxcore.rest.Progress
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-    with Progress(*columns, console=console) as bar:
+    with RichProgress(*columns, console=console) as bar:
         task = None
         while True:
             st = poll()
@@ -66,7 +67,7 @@ def _bar(poll: Callable[[], StudyPublic], console: Console, interval: float) -> 
             bar.update(task, completed=p.evaluations,
                        description=f"outer {p.outer}/{p.outer_total} inner "
                                    f"{p.inner}/{p.inner_total}",
-                       info=f"runs {p.simulations}/{p.simulations_total} best {_best(st)}"
+                       info=f"runs {p.simulations}/{p.simulations_total} best {_best_text(st)}"
                             + ("" if st.status == "running" else f" [{st.status}]"))
             if st.status not in ACTIVE_STATUSES:
                 return st
