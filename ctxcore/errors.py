@@ -6,6 +6,9 @@ service) can turn it into a clear message without catching unrelated bugs.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
+from typing import Any, Protocol
+
 
 class CtxError(Exception):
     """Base class of every ctxcore error."""
@@ -36,3 +39,39 @@ class StudyStateError(CtxError, RuntimeError):
 
 class NotFittedError(CtxError, RuntimeError):
     """A model or policy was used before it had any data."""
+
+
+# -- pydantic validation errors as messages naming the field ------------------------------------
+#: The first part of a request error's location that names where, not which field.
+REQUEST_PARTS = ("body", "query", "path", "header")
+
+
+class _HasErrors(Protocol):
+    def errors(self) -> Any: ...
+
+
+def field_errors(exc: _HasErrors, prefix: str = "", *,
+                 request: bool = False) -> list[dict[str, str]]:
+    """Every error of a pydantic ``ValidationError`` (or FastAPI ``RequestValidationError``) as
+    ``{"field", "message", "type"}``: ``field`` the error's location joined by dots after
+    ``prefix`` (``request``: without a leading :data:`REQUEST_PARTS` part; ``spec`` when
+    empty), ``message`` pydantic's without its ``Value error, `` prefix."""
+    out = []
+    for err in exc.errors():
+        parts = [str(p) for p in err["loc"]]
+        if request and parts and parts[0] in REQUEST_PARTS:
+            parts = parts[1:]
+        field = ".".join([prefix, *parts] if prefix else parts) or "spec"
+        out.append({"field": field, "message": str(err["msg"]).removeprefix("Value error, "),
+                    "type": str(err["type"])})
+    return out
+
+
+def join_field_errors(errors: Iterable[Mapping[str, str]]) -> str:
+    """``field: message`` of each of :func:`field_errors`, joined by ``; ``."""
+    return "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+
+
+def validation_message(exc: _HasErrors, prefix: str = "") -> str:
+    """One message naming every bad field of a validation error (see :func:`field_errors`)."""
+    return join_field_errors(field_errors(exc, prefix))

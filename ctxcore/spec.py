@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ctxcore.errors import CtxError, SpecError
+from ctxcore.errors import CtxError, SpecError, validation_message
 from ctxcore.space import MAX_DIMS, Box, Dim
 
 #: Documented upper limits; a spec above them is refused rather than run for days.
@@ -331,7 +331,7 @@ class StudySpec(_Model):
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            raise SpecError(format_validation_error(exc)) from None
+            raise SpecError(validation_message(exc)) from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> StudySpec:
@@ -354,12 +354,3 @@ class StudySpec(_Model):
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
-
-def format_validation_error(exc: ValidationError) -> str:
-    """``field.path: message`` for every error of a pydantic validation error, joined by ``; ``."""
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "spec"
-        msg = err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
-    return "; ".join(parts)

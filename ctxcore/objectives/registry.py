@@ -19,7 +19,13 @@ from typing import Any, Protocol
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from ctxcore.errors import ObjectiveError, ObjectiveValueError, SpecError, UnknownObjectiveError
+from ctxcore.errors import (
+    ObjectiveError,
+    ObjectiveValueError,
+    SpecError,
+    UnknownObjectiveError,
+    validation_message,
+)
 
 ObjectiveFn = Callable[[np.ndarray, np.ndarray, int], "float | Mapping[str, float]"]
 
@@ -114,11 +120,7 @@ def validate_params(name: str, params: Mapping[str, Any]) -> dict[str, Any]:
     try:
         return entry.params_model.model_validate(dict(params)).model_dump(mode="json")
     except ValidationError as exc:
-        msgs = "; ".join(
-            f"objective.params.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
-            for e in exc.errors()
-        )
-        raise SpecError(msgs) from None
+        raise SpecError(validation_message(exc, "objective.params")) from None
 
 
 def _import_callable(path: str) -> Objective:

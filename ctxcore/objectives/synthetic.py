@@ -36,7 +36,7 @@ from typing import Annotated, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from ctxcore.errors import SpecError
+from ctxcore.errors import SpecError, validation_message
 from ctxcore.objectives.registry import register
 from ctxcore.space import Box
 
@@ -65,10 +65,7 @@ def _check_params(**params: object) -> NoiseParams:
     try:
         return NoiseParams.model_validate(params)
     except ValidationError as exc:
-        raise SpecError("; ".join(
-            f"objective.params.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
-            for e in exc.errors()
-        )) from None
+        raise SpecError(validation_message(exc, "objective.params")) from None
 
 
 def _log_sigmoid(x: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from ctxcore.errors import field_errors, join_field_errors
 from ctxcore.executors import InProcessExecutor
 from services.api.db import Database, upgrade
 from services.api.deps import AppContext
@@ -84,19 +85,10 @@ def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | Non
     return Engine(db, store, orchestrator, service, metrics)
 
 
-def _field(loc: tuple[object, ...]) -> str:
-    parts = [str(p) for p in loc]
-    if parts and parts[0] in ("body", "query", "path", "header"):
-        parts = parts[1:]
-    return ".".join(parts) or "spec"
-
-
 async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
     """422 whose body names each offending field: ``{"detail": "...", "errors": [...]}``."""
-    errors = [{"field": _field(tuple(e["loc"])),
-               "message": str(e["msg"]).removeprefix("Value error, "), "type": e["type"]}
-              for e in exc.errors()]
-    detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+    errors = field_errors(exc, request=True)
+    detail = join_field_errors(errors)
     return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
 
 
