@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import partial
@@ -115,7 +116,7 @@ def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
     model.eval()
 
 
-class HyperparameterBacked:
+class HyperparameterBacked(ABC):
     """Data plus JSON-able hyperparameters, the torch model rebuilt from them when needed.
 
     Queries always use a model rebuilt from the stored params, exactly as a resumed study does,
@@ -127,8 +128,10 @@ class HyperparameterBacked:
     params: Params | None = None
     _model: Any = None
 
+    @abstractmethod
     def _build(self, init_seed: int | None = None) -> Any:
-        raise NotImplementedError
+        """The torch model on the current data, with ``params`` loaded when set (else built
+        from ``init_seed``)."""
 
     def _train(self, model: Any, seed: int) -> None:
         fit_exact(model, seed)

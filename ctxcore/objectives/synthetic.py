@@ -30,6 +30,7 @@ maximum over a box sits at a vertex, and the KKT candidates hold every local max
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Annotated, ClassVar
 
@@ -72,7 +73,7 @@ def _log_sigmoid(x: np.ndarray) -> np.ndarray:
     return -np.logaddexp(0.0, -x)  # log(1 / (1 + exp(-x))) without underflow
 
 
-class SyntheticObjective:
+class SyntheticObjective(ABC):
     """Base class: noise, shape handling and the evaluation of a known ``f(z, theta)``.
 
     Subclasses set ``variables``/``contexts`` and implement :meth:`_f` (noiseless values of
@@ -88,13 +89,13 @@ class SyntheticObjective:
         self.noise_sd = float(_check_params(noise_sd=noise_sd).noise_sd)
 
     # -- to implement -------------------------------------------------------------------------
+    @abstractmethod
     def _f(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Noiseless values for ``z`` of shape ``(..., d_z)`` and ``t`` of ``(..., d_t)``."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _optimum(self, t: np.ndarray) -> np.ndarray:
         """Minimizers ``(n, d_z)`` over the variable box for contexts ``t`` of ``(n, d_t)``."""
-        raise NotImplementedError
 
     def _worst(self, t: np.ndarray) -> np.ndarray:
         """Maxima ``(n,)`` of ``f`` over the variable box: at a vertex for a function convex in
