@@ -52,14 +52,6 @@ class Request:
     seeds: tuple[int, ...]
     kind: str  # "sobol", "ucb" or "qlognei"
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Request:
-        return cls(int(d["outer"]), int(d["inner"]), tuple(map(float, d["theta"])),
-                   tuple(map(float, d["z"])), tuple(map(int, d["seeds"])), str(d["kind"]))
-
 
 @dataclass(frozen=True)
 class Observation:

@@ -178,20 +178,11 @@ def bench(name: str = typer.Argument(..., help="benchmark name: bench/bench_NAME
 
 # submit, studies, status, pause, resume, cancel, policy, download: against a server over REST
 from services.cli_remote import app as remote_app  # noqa: E402 - after app exists, on purpose
+from services.cli_sim import sim  # noqa: E402 - the CAV simulator's command (imports it lazily)
 
 app.add_typer(remote_app)
 
-
-def _register_optional() -> None:
-    """Commands whose modules other parts of the project provide."""
-    try:
-        from services.cli_sim import sim
-    except ImportError:  # the CAV simulator's command is not installed in this checkout
-        return
-    app.command("sim")(sim)
-
-
-_register_optional()
+app.command("sim")(sim)
 
 
 if __name__ == "__main__":

@@ -37,17 +37,6 @@ def hdv_cost(a: np.ndarray | float, p2: float, v2: float, p1_next: float, w21: f
     return w21 * a * a + w22 * (vn - v_ref) ** 2 - w12 * np.log(p1_next ** 2 + pn * pn + eps)
 
 
-def hdv_cost_grad(a: np.ndarray | float, p2: float, v2: float, p1_next: float, w21: float,
-                  w22: float, w12: float, v_ref: float, eps: float,
-                  dt: float) -> np.ndarray | float:
-    """``f'(a)``: the first-order optimality condition the IRL estimator fits."""
-    a = np.asarray(a, float)
-    c = 0.5 * dt * dt
-    pn = p2 + dt * v2 + c * a
-    return (2.0 * w21 * a + 2.0 * w22 * dt * (v2 + dt * a - v_ref)
-            - 2.0 * w12 * c * pn / (p1_next ** 2 + pn * pn + eps))
-
-
 def stationary_cubic(p2: float, v2: float, p1_next: float, w21: float, w22: float, w12: float,
                      v_ref: float, eps: float, dt: float) -> np.ndarray:
     """Coefficients (highest first) of ``f'(a)·D(a)``, whose real roots are ``f``'s stationary
