@@ -11,19 +11,19 @@ from ctxcore.errors import ObjectiveError, SpecError
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.space import Box
 
-__all__ = ["KnownOptimumObjective", "Policy", "PolicyError", "PolicyPrediction",
+__all__ = ["KnownOptimumObjective", "PolicyLike", "PolicyError", "PolicyPrediction",
            "normalized_regret", "policy_error"]
 
 
 class PolicyPrediction(Protocol):
-    """What ``Policy.predict`` returns: anything with a ``mean`` of shape ``(n, d_z)``."""
+    """What ``PolicyLike.predict`` returns: anything with a ``mean`` of shape ``(n, d_z)``."""
 
     @property
     def mean(self) -> Any:  # numpy array, or a tensor convertible to one
         ...
 
 
-class Policy(Protocol):
+class PolicyLike(Protocol):
     """A learned policy: ``predict(theta)`` for contexts ``(n, d_t)``."""
 
     def predict(self, theta: np.ndarray) -> PolicyPrediction:
@@ -116,14 +116,14 @@ def _to_numpy(x: Any) -> np.ndarray:
 
 
 def policy_error(
-    policy: Policy, objective: KnownOptimumObjective | ObjectiveHandle, n_test: int = 200,
+    policy: PolicyLike, objective: KnownOptimumObjective | ObjectiveHandle, n_test: int = 200,
     seed: int = 0,
 ) -> PolicyError:
     """Distance and regret of a policy's mean prediction against the true optimum.
 
     Parameters
     ----------
-    policy : Policy
+    policy : PolicyLike
         Anything with ``predict(theta)`` returning an object whose ``.mean`` has shape
         ``(n, d_z)`` for ``theta`` of shape ``(n, d_t)``.
     objective : objective instance or ObjectiveHandle

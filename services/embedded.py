@@ -23,7 +23,7 @@ from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
 from ctxcore.progress import follow
 from ctxcore.spec import StudySpec
-from services.api.main import Engine, start_engine
+from services.api.main import ServiceRuntime, start_runtime
 from services.api.models import ACTIVE_STATUSES
 from services.api.settings import Settings
 
@@ -61,15 +61,16 @@ class EmbeddedRun:
                                  broker_url=None, workers=n, lease_ttl=10.0,
                                  resume_on_start=False)
         self.console = Console(stderr=True)
-        self.engine: Engine = start_engine(self.settings, resume=False, scan_orphans=False)
+        self.runtime: ServiceRuntime = start_runtime(self.settings, resume=False,
+                                                     scan_orphans=False)
         try:
             self.study_id = self._find_or_create()
         except BaseException:
-            self.engine.close()
+            self.runtime.close()
             raise
 
     def _find_or_create(self) -> str:
-        store, service = self.engine.store, self.engine.service
+        store, service = self.runtime.store, self.runtime.service
         rows, _ = store.list_studies(limit=10, offset=0)
         wanted = self.spec.model_dump(mode="json")
         for row in rows:
@@ -84,10 +85,10 @@ class EmbeddedRun:
             if row.status != "completed":
                 self.console.print(f"resuming study {row.id} ({row.evaluations_done} "
                                    "evaluations stored)")
-                _warm_pool(self.engine.orchestrator.executor)
-                self.engine.orchestrator.drive(row.id)
+                _warm_pool(self.runtime.orchestrator.executor)
+                self.runtime.orchestrator.drive(row.id)
             return row.id
-        _warm_pool(self.engine.orchestrator.executor)
+        _warm_pool(self.runtime.orchestrator.executor)
         return service.create(self.spec).id
 
     def run(self) -> int:
@@ -95,15 +96,15 @@ class EmbeddedRun:
         try:
             status = self._follow()
         except KeyboardInterrupt:
-            self.engine.store.transition(self.study_id, ACTIVE_STATUSES, "paused")
-            self.engine.orchestrator.interrupt(self.study_id, "interrupted")
-            self.engine.close()
+            self.runtime.store.transition(self.study_id, ACTIVE_STATUSES, "paused")
+            self.runtime.orchestrator.interrupt(self.study_id, "interrupted")
+            self.runtime.close()
             self.console.print(f"[yellow]interrupted[/]: the study is paused in {self.out}; run "
                                "the same command again to resume it")
             return 130
         try:
             if status != "completed":
-                error = self.engine.service.get(self.study_id).error
+                error = self.runtime.service.get(self.study_id).error
                 self.console.print(f"[red]study {status}[/]: {error}")
                 self._write_outputs()
                 return 1
@@ -113,15 +114,15 @@ class EmbeddedRun:
                                f"and summary.json to {self.out}")
             return 0
         finally:
-            self.engine.close()
+            self.runtime.close()
 
     def _follow(self) -> str:
-        return follow(lambda: self.engine.service.get(self.study_id), console=self.console,
+        return follow(lambda: self.runtime.service.get(self.study_id), console=self.console,
                       interval=0.25).status
 
     def _print_policy(self) -> None:
         """The learned policy at each sampled context beside the inner loop's solution there."""
-        row = self.engine.store.policy(self.study_id)
+        row = self.runtime.store.policy(self.study_id)
         if row is None:
             return
         policy = Policy(row.artifact)
@@ -147,7 +148,7 @@ class EmbeddedRun:
         from services.api.service import study_surrogate
 
         try:
-            surrogate = study_surrogate(self.engine.store, self.study_id, self.spec)
+            surrogate = study_surrogate(self.runtime.store, self.study_id, self.spec)
         except Exception as exc:  # never lose the other outputs over it
             self.console.print(f"[yellow]surrogate.json not written[/]: {exc}")
             return
@@ -155,7 +156,7 @@ class EmbeddedRun:
             (self.out / "surrogate.json").write_text(json.dumps(surrogate))
 
     def _write_outputs(self) -> None:
-        store, service = self.engine.store, self.engine.service
+        store, service = self.runtime.store, self.runtime.service
         row = store.policy(self.study_id)
         if row is not None:
             (self.out / "policy.json").write_text(json.dumps(row.artifact))

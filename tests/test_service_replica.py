@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ctxcore import Policy, StudySpec
-from services.api.main import start_engine
+from services.api.main import start_runtime
 from services.api.settings import Settings
 
 SPEC = {
@@ -22,7 +22,7 @@ SPEC = {
 
 def test_serving_replica_drives_nothing_and_serves_the_policy(tmp_path: Path):
     url = f"sqlite:///{tmp_path / 'ctx.db'}"
-    serving = start_engine(Settings(database_url=url, orchestrate=False, workers=0,
+    serving = start_runtime(Settings(database_url=url, orchestrate=False, workers=0,
                                     lease_ttl=1.5, policy_cache_ttl=0.0))
     orchestrating = None
     try:
@@ -31,7 +31,7 @@ def test_serving_replica_drives_nothing_and_serves_the_policy(tmp_path: Path):
         assert serving.service.get(study.id).status == "queued"
         assert serving.orchestrator.runner(study.id) is None
 
-        orchestrating = start_engine(Settings(database_url=url, workers=0, lease_ttl=1.5),
+        orchestrating = start_runtime(Settings(database_url=url, workers=0, lease_ttl=1.5),
                                      migrate=False)
         deadline = time.monotonic() + 120
         while serving.service.get(study.id).status != "completed":

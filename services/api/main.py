@@ -1,5 +1,6 @@
-"""The app factory: ``create_app(settings)`` composes routers; the lifespan builds the engine,
-executor, orchestrator and caches (never at import time), and resumes interrupted studies."""
+"""The app factory: ``create_app(settings)`` composes routers; the lifespan builds the
+:class:`ServiceRuntime` (database, executor, orchestrator and caches; never at import time), and
+resumes interrupted studies."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ log = logging.getLogger("ctx.api")
 
 
 @dataclass
-class Engine:
+class ServiceRuntime:
     """The running parts of a service instance (also used by ``ctx run`` without HTTP)."""
 
     db: Database
@@ -41,14 +42,14 @@ class Engine:
     metrics: ServiceMetrics
 
     def close(self) -> None:
-        """Stop the runners (studies stay resumable), then the executor and the engine."""
+        """Stop the runners (studies stay resumable), then the executor and the database."""
         self.orchestrator.shutdown()
         self.orchestrator.executor.close()
         self.db.dispose()
 
 
-def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
-                 scan_orphans: bool = True) -> Engine:
+def start_runtime(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
+                  scan_orphans: bool = True) -> ServiceRuntime:
     """Upgrade the schema, build store, executor, orchestrator and service, and start them.
 
     Sets torch's default dtype to float64 for this process: the orchestrator's models run in
@@ -82,7 +83,7 @@ def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | Non
         resumed = orchestrator.resume_all()
         if resumed:
             log.info("resumed %d studies: %s", len(resumed), ", ".join(resumed))
-    return Engine(db, store, orchestrator, service, metrics)
+    return ServiceRuntime(db, store, orchestrator, service, metrics)
 
 
 async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -110,13 +111,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         cfg = settings or Settings()
-        engine = start_engine(cfg)
-        app.state.ctx = AppContext(settings=cfg, db=engine.db, service=engine.service,
-                                   metrics=engine.metrics)
+        runtime = start_runtime(cfg)
+        app.state.ctx = AppContext(settings=cfg, db=runtime.db, service=runtime.service,
+                                   metrics=runtime.metrics)
         try:
             yield
         finally:
-            engine.close()
+            runtime.close()
 
     app = FastAPI(title="ctx experiment service", version="0.1.0", lifespan=lifespan,
                   description="Contextual BO studies, their evaluations and the learned policy.")
