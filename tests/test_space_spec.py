@@ -115,3 +115,23 @@ def test_every_example_spec_is_valid():
     for path in examples:
         spec = StudySpec.from_yaml(path)
         assert spec.total_evaluations >= 1
+
+
+def test_best_follows_the_sense_and_skips_missing_values():
+    from types import SimpleNamespace
+
+    spec = StudySpec.model_validate(BASE)
+    evals = [SimpleNamespace(value=v) for v in (3.0, None, 1.0, 1.0, 5.0)]
+    assert spec.best(evals) is evals[2]  # minimize; the first of equals
+    assert spec.model_copy(update={"sense": "maximize"}).best(evals) is evals[4]
+    assert spec.best([None, 2.0], key=lambda v: v) == 2.0
+    assert spec.best([]) is None and spec.best([SimpleNamespace(value=None)]) is None
+
+
+def test_budget_of_a_stored_spec_counts_like_the_spec():
+    data = {**BASE, "outer": {"iterations": 4, "initial": 2},
+            "inner": {"iterations": 6, "initial": 3, "confirm": 1}}
+    spec = StudySpec.model_validate(data)
+    budget = StudySpec.budget_of(spec.model_dump(mode="json"))
+    assert budget.total_evaluations == spec.total_evaluations == 3 + 4 * 7
+    assert [budget.inner_total(j) for j in (0, 1)] == [spec.inner_total(0), spec.inner_total(1)]
