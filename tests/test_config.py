@@ -32,7 +32,7 @@ def test_environment_is_read_with_the_ctx_prefix(monkeypatch):
     assert s.cav_compile is False and s.cache_dir is None
     with pytest.raises(ValidationError), config.override(torch_threads="many"):
         pass
-    assert config.settings().torch_threads >= 0  # the failed override left nothing behind
+    assert not config._overrides  # the failed override left nothing behind
 
 
 def test_field_errors_name_the_field():
