@@ -178,12 +178,3 @@ class Policy:
         except json.JSONDecodeError as exc:
             raise SpecError(f"policy artifact is not valid JSON: {exc}") from None
         return cls(data)
-
-    def with_meta(self, *, study_id: str | None = None, version: int | None = None) -> Policy:
-        """A copy with another study id or version."""
-        art = dict(self.artifact)
-        if study_id is not None:
-            art["study_id"] = study_id
-        if version is not None:
-            art["version"] = int(version)
-        return Policy(art)

@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from ctxcore.errors import CtxError, SpecError
+from ctxcore.errors import CtxError, SpecError, validation_message
 from ctxcore.space import MAX_DIMS, Box, Dim
 
 #: Documented upper limits; a spec above them is refused rather than run for days.
@@ -23,6 +25,8 @@ MAX_OUTER_ITERATIONS = 500
 MAX_INNER_ITERATIONS = 500
 MAX_SIMULATIONS = 100_000
 MAX_SURROGATE_POINTS = 5_000
+
+T = TypeVar("T")
 
 
 class _Model(BaseModel):
@@ -288,6 +292,18 @@ class StudySpec(_Model):
         """+1 to maximize, −1 to minimize: the internal models always maximize ``sign·J``."""
         return 1.0 if self.sense == "maximize" else -1.0
 
+    def best(self, items: Iterable[T],
+             key: Callable[[T], float | None] = attrgetter("value")) -> T | None:
+        """The item of ``items`` whose ``key`` (default: its ``value``) is best under ``sense``,
+        the first of equals; items whose ``key`` is None are skipped; None when none is left.
+
+        ``spec.best(evaluations)`` is the best evaluation, ``spec.best(values, key=lambda v:
+        v)`` the best of plain values."""
+        scored = [(k, item) for item in items if (k := key(item)) is not None]
+        if not scored:
+            return None
+        return max(scored, key=lambda pair: self.sign * pair[0])[1]
+
     def inner_total(self, outer: int) -> int:
         """Evaluations in the inner loop of outer iteration ``outer``: its acquisition steps
         and confirmations, plus the Sobol points of the first context."""
@@ -302,12 +318,20 @@ class StudySpec(_Model):
                                                               self.inner.confirm)
 
     @classmethod
+    def budget_of(cls, data: dict[str, Any]) -> StudySpec:
+        """A spec holding only the validated ``outer`` and ``inner`` of the stored spec ``data``:
+        enough for :meth:`inner_total` and :attr:`total_evaluations`, without validating the
+        objective (which imports its module)."""
+        return cls.model_construct(outer=OuterSpec.model_validate(data.get("outer", {})),
+                                   inner=InnerSpec.model_validate(data.get("inner", {})))
+
+    @classmethod
     def parse(cls, data: Any) -> StudySpec:
         """Validate ``data``, raising :class:`SpecError` whose message lists every bad field."""
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            raise SpecError(format_validation_error(exc)) from None
+            raise SpecError(validation_message(exc)) from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> StudySpec:
@@ -330,12 +354,3 @@ class StudySpec(_Model):
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
-
-def format_validation_error(exc: ValidationError) -> str:
-    """``field.path: message`` for every error of a pydantic validation error, joined by ``; ``."""
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "spec"
-        msg = err["msg"].removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
-    return "; ".join(parts)

@@ -67,10 +67,7 @@ class StudyResult:
 
     @property
     def best(self) -> Evaluation | None:
-        done = [e for e in self.evaluations if e.value is not None]
-        if not done:
-            return None
-        return max(done, key=lambda e: self.spec.sign * e.value)  # type: ignore[operator]
+        return self.spec.best(self.evaluations)
 
 
 ProgressFn = Callable[[StudyDriver, Evaluation], None]

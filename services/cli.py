@@ -53,8 +53,10 @@ def worker(concurrency: int = typer.Option(None, "-c", "--concurrency",
     """Run a Celery worker on CTX_BROKER_URL (stateless: broker only, no database)."""
     import os
 
-    if not os.environ.get("CTX_BROKER_URL"):
-        typer.echo("CTX_BROKER_URL is not set; using redis://127.0.0.1:6379/0", err=True)
+    from services.api.settings import DEFAULT_BROKER_URL, Settings
+
+    if not Settings().broker_url:
+        typer.echo(f"CTX_BROKER_URL is not set; using {DEFAULT_BROKER_URL}", err=True)
     from services.worker.celery_app import app as celery_app
 
     argv = ["worker", "--loglevel", loglevel, "--pool", "prefork",
@@ -176,20 +178,11 @@ def bench(name: str = typer.Argument(..., help="benchmark name: bench/bench_NAME
 
 # submit, studies, status, pause, resume, cancel, policy, download: against a server over REST
 from services.cli_remote import app as remote_app  # noqa: E402 - after app exists, on purpose
+from services.cli_sim import sim  # noqa: E402 - the CAV simulator's command (imports it lazily)
 
 app.add_typer(remote_app)
 
-
-def _register_optional() -> None:
-    """Commands whose modules other parts of the project provide."""
-    try:
-        from services.cli_sim import sim
-    except ImportError:  # the CAV simulator's command is not installed in this checkout
-        return
-    app.command("sim")(sim)
-
-
-_register_optional()
+app.command("sim")(sim)
 
 
 if __name__ == "__main__":

@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
-import os
 import warnings
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import partial
 from typing import Any
 
 import gpytorch
 import torch
 from botorch.exceptions.warnings import OptimizationWarning
 from botorch.fit import fit_gpytorch_mll
+from botorch.optim.fit import fit_gpytorch_mll_torch
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.warnings import NumericalWarning
 
+from ctxcore.config import settings
 from ctxcore.seeding import torch_seed
 
 DTYPE = torch.float64
@@ -24,13 +27,8 @@ Params = dict[str, Any]
 
 
 def torch_threads() -> int:
-    """Intra-op threads for model work: ``CTX_TORCH_THREADS``, default 1.
-
-    Our matrices are small (at most a few thousand rows); with several threads torch spends more
-    time synchronizing than computing, and far more when simulation workers share the cores
-    (a 30-point DKL fit measured 1.7 s on one thread against 8.5 s on two, beside one busy core).
-    """
-    return max(1, int(os.environ.get("CTX_TORCH_THREADS", "1")))
+    """Intra-op threads for model work: ``CoreSettings.torch_threads`` (``CTX_TORCH_THREADS``)."""
+    return max(1, settings().torch_threads)
 
 
 @contextmanager
@@ -103,33 +101,22 @@ def fit_exact(model: torch.nn.Module, seed: int, maxiter: int = 200) -> None:
 
 
 def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
-    """Fit every parameter (network weights included) with Adam on the exact marginal likelihood."""
+    """Fit every parameter (network weights included) with Adam on the exact marginal likelihood.
+
+    BoTorch's ``fit_gpytorch_mll_torch`` runs exactly ``steps`` Adam steps (no early stop: its
+    default ``ExpMAStoppingCriterion`` would make the step count depend on the data) and
+    clamps each constrained parameter into its bounds after every step, so a noise whose
+    constraint has no transform cannot step below its floor.
+    """
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
-    model.train()
+    mll.train()
     with torch_seed(seed), exact():
-        opt = torch.optim.Adam(model.parameters(), lr=lr)
-        train_x = model.train_inputs[0]
-        train_y = model.train_targets
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = -mll(model(train_x), train_y).sum()
-            loss.backward()
-            opt.step()
-            _project_onto_constraints(model)
+        fit_gpytorch_mll_torch(mll, step_limit=steps, stopping_criterion=None,
+                               optimizer=partial(torch.optim.Adam, lr=lr))
     model.eval()
 
 
-def _project_onto_constraints(model: torch.nn.Module) -> None:
-    """Clamp parameters whose constraint has no transform (BoTorch bounds them in L-BFGS-B;
-    Adam needs the projection, or a noise could step below zero)."""
-    with torch.no_grad():
-        for _, param, constraint in model.named_parameters_and_constraints():
-            if constraint is not None and not constraint.enforced:
-                param.clamp_(min=float(constraint.lower_bound.min()),
-                             max=float(constraint.upper_bound.max()))
-
-
-class HyperparameterBacked:
+class HyperparameterBacked(ABC):
     """Data plus JSON-able hyperparameters, the torch model rebuilt from them when needed.
 
     Queries always use a model rebuilt from the stored params, exactly as a resumed study does,
@@ -141,8 +128,10 @@ class HyperparameterBacked:
     params: Params | None = None
     _model: Any = None
 
+    @abstractmethod
     def _build(self, init_seed: int | None = None) -> Any:
-        raise NotImplementedError
+        """The torch model on the current data, with ``params`` loaded when set (else built
+        from ``init_seed``)."""
 
     def _train(self, model: Any, seed: int) -> None:
         fit_exact(model, seed)

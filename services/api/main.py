@@ -1,5 +1,6 @@
-"""The app factory: ``create_app(settings)`` composes routers; the lifespan builds the engine,
-executor, orchestrator and caches (never at import time), and resumes interrupted studies."""
+"""The app factory: ``create_app(settings)`` composes routers; the lifespan builds the
+:class:`ServiceRuntime` (database, executor, orchestrator and caches; never at import time), and
+resumes interrupted studies."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from ctxcore.errors import field_errors, join_field_errors
 from services.api.db import Database, upgrade
 from services.api.deps import AppContext
 from services.api.errors import FieldInvalid, Invalid, ServiceError
@@ -29,7 +31,7 @@ log = logging.getLogger("ctx.api")
 
 
 @dataclass
-class Engine:
+class ServiceRuntime:
     """The running parts of a service instance (also used by ``ctx run`` without HTTP)."""
 
     db: Database
@@ -39,14 +41,14 @@ class Engine:
     metrics: ServiceMetrics
 
     def close(self) -> None:
-        """Stop the runners (studies stay resumable), then the executor and the engine."""
+        """Stop the runners (studies stay resumable), then the executor and the database."""
         self.orchestrator.shutdown()
         self.orchestrator.executor.close()
         self.db.dispose()
 
 
-def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
-                 scan_orphans: bool = True) -> Engine:
+def start_runtime(settings: Settings, *, migrate: bool = True, resume: bool | None = None,
+                  scan_orphans: bool = True) -> ServiceRuntime:
     """Upgrade the schema, build store, executor, orchestrator and service, and start them.
 
     Sets torch's default dtype to float64 for this process: the orchestrator's models run in
@@ -79,22 +81,13 @@ def start_engine(settings: Settings, *, migrate: bool = True, resume: bool | Non
         resumed = orchestrator.resume_all()
         if resumed:
             log.info("resumed %d studies: %s", len(resumed), ", ".join(resumed))
-    return Engine(db, store, orchestrator, service, metrics)
-
-
-def _field(loc: tuple[object, ...]) -> str:
-    parts = [str(p) for p in loc]
-    if parts and parts[0] in ("body", "query", "path", "header"):
-        parts = parts[1:]
-    return ".".join(parts) or "spec"
+    return ServiceRuntime(db, store, orchestrator, service, metrics)
 
 
 async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
     """422 whose body names each offending field: ``{"detail": "...", "errors": [...]}``."""
-    errors = [{"field": _field(tuple(e["loc"])),
-               "message": str(e["msg"]).removeprefix("Value error, "), "type": e["type"]}
-              for e in exc.errors()]
-    detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+    errors = field_errors(exc, request=True)
+    detail = join_field_errors(errors)
     return JSONResponse({"detail": detail, "errors": errors}, status_code=422)
 
 
@@ -116,13 +109,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         cfg = settings or Settings()
-        engine = start_engine(cfg)
-        app.state.ctx = AppContext(settings=cfg, db=engine.db, service=engine.service,
-                                   metrics=engine.metrics)
+        runtime = start_runtime(cfg)
+        app.state.ctx = AppContext(settings=cfg, db=runtime.db, service=runtime.service,
+                                   metrics=runtime.metrics)
         try:
             yield
         finally:
-            engine.close()
+            runtime.close()
 
     app = FastAPI(title="ctx experiment service", version="0.1.0", lifespan=lifespan,
                   description="Contextual BO studies, their evaluations and the learned policy.")

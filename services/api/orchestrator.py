@@ -188,10 +188,8 @@ class StudyRunner(threading.Thread):
 
     @staticmethod
     def _best(spec: StudySpec, driver: StudyDriver) -> float | None:
-        vals = [o.value for o in driver.history if o.value is not None]
-        if not vals:
-            return None
-        return max(vals, key=lambda v: spec.sign * v)
+        best = spec.best(driver.history)
+        return None if best is None else best.value
 
     # -- one evaluation --------------------------------------------------------------------
     def _evaluate(self, spec: StudySpec, driver: StudyDriver, objective: ObjectiveHandle,
@@ -222,8 +220,7 @@ class StudyRunner(threading.Thread):
         metrics = summarize_runs(runs) if runs and error is None else None
         with _MODEL_LOCK:
             told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
-        if value is not None and (best is None or spec.sign * value > spec.sign * best):
-            best = value
+        best = spec.best([best, value], key=lambda v: v)
         solution = policy = None
         if told.solution is not None:
             solution = (told.solution.outer, list(told.solution.theta), list(told.solution.z))
