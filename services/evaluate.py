@@ -24,12 +24,12 @@ from ctxcore.errors import ObjectiveError
 from ctxcore.objectives.cav.params import CavParams
 from ctxcore.objectives.cav.table2 import (
     Controller,
-    EvalSetup,
+    Table2Setup,
     default_controllers,
     make_scenarios,
     policy_heatmaps,
     refit_policy,
-    run_evaluation,
+    run_table2,
     scenario_hash,
     trajectory_figures,
     write_report,
@@ -148,7 +148,7 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
 
     console = console or Console(stderr=True)
     params = CavParams.model_validate(inputs.params).model_dump(mode="json")
-    setup = EvalSetup(seed=seed, params=params, policy=inputs.policy,
+    setup = Table2Setup(seed=seed, params=params, policy=inputs.policy,
                       surrogate=inputs.surrogate, argmax_tol=argmax_tol)
     rows = default_controllers(with_surrogate=inputs.surrogate is not None)
     if inputs.surrogate is None:
@@ -191,7 +191,7 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
             def on_progress(p: Any) -> None:
                 show(p.done, f"new {p.new}, stored before {p.skipped}")
 
-            records = run_evaluation(setup, rows, runs, out, executor=executor,
+            records = run_table2(setup, rows, runs, out, executor=executor,
                                      batch_size=batch_size, max_new_runs=max_new_runs,
                                      on_progress=on_progress, meta=meta,
                                      should_stop=stop.is_set)
@@ -223,7 +223,7 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
     return 0
 
 
-def _figures(setup: EvalSetup, inputs: Inputs, scenarios: list[Any], out: Path,
+def _figures(setup: Table2Setup, inputs: Inputs, scenarios: list[Any], out: Path,
              console: Console) -> None:
     """Fig. 2 (Matérn 3/2 and DKL solution models side by side) and four trajectories."""
     policy = Policy(inputs.policy)

@@ -40,7 +40,7 @@ medians and 99th percentiles over every step of every run survive resuming and a
 to bin resolution: the policy query, the IRL step, the MPC step, and the adaptive #2 argmax (per
 step including reuses, and per actual solve).
 
-**Resuming**: :func:`run_evaluation` appends one JSON line per run to ``runs.jsonl`` and flushes it;
+**Resuming**: :func:`run_table2` appends one JSON line per run to ``runs.jsonl`` and flushes it;
 on start it reads what is there (a torn last line is dropped), skips every stored
 ``(controller, index)`` and aggregates the rows in index order, so an interrupted evaluation
 resumed gives the table an uninterrupted one gives.
@@ -48,7 +48,7 @@ resumed gives the table an uninterrupted one gives.
 
 from ctxcore.objectives.cav.table2.controllers import (
     Controller,
-    EvalSetup,
+    Table2Setup,
     default_controllers,
     run_one,
 )
@@ -78,9 +78,9 @@ from ctxcore.objectives.cav.table2.report import (
 from ctxcore.objectives.cav.table2.runner import (
     META_FILE,
     OBJECTIVE,
-    Progress,
+    Table2Progress,
     Table2Run,
-    run_evaluation,
+    run_table2,
 )
 from ctxcore.objectives.cav.table2.scenarios import (
     Scenario,
@@ -92,9 +92,10 @@ from ctxcore.objectives.cav.table2.timing import TIMERS, histogram, histogram_qu
 
 __all__ = [
     "CSV_FIELDS", "META_FILE", "PAPER_RUNS", "PAPER_TABLE", "PAPER_TIMING_MS", "RUNS_FILE",
-    "OBJECTIVE", "STYLE_TARGETS", "TIMERS", "Controller", "EvalSetup", "Progress", "Table2Run",
+    "OBJECTIVE", "STYLE_TARGETS", "TIMERS", "Controller", "Table2Progress", "Table2Run",
+    "Table2Setup",
     "Scenario", "csv_fields", "default_controllers", "histogram", "histogram_quantiles",
     "make_scenarios", "pick_styles", "policy_heatmaps", "read_runs", "refit_policy",
-    "render_table", "run_evaluation", "run_one", "scenario_at", "scenario_hash",
+    "render_table", "run_table2", "run_one", "scenario_at", "scenario_hash",
     "summarize_table", "timing_summary", "trajectory_figures", "write_csv", "write_report",
 ]

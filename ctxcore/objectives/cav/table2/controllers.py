@@ -64,7 +64,7 @@ class _TimedPolicy:
 
 
 @dataclass
-class EvalSetup:
+class Table2Setup:
     """Everything a run needs: the scenario seed and box, the CAV params, the models."""
 
     seed: int
@@ -96,7 +96,7 @@ class EvalSetup:
 _MODELS: dict[str, tuple[Policy, MeanArgmax | None]] = {}
 
 
-def _models(setup: EvalSetup) -> tuple[Policy, MeanArgmax | None]:
+def _models(setup: Table2Setup) -> tuple[Policy, MeanArgmax | None]:
     """The numpy policy and the adaptive #2 solver, built once per process."""
     got = _MODELS.get(setup.key)
     if got is None:
@@ -122,7 +122,7 @@ def _one_blas_thread() -> Any:
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def run_one(setup: EvalSetup, controller: Controller, scenario: Scenario
+def run_one(setup: Table2Setup, controller: Controller, scenario: Scenario
             ) -> tuple[Trajectory, dict[str, Any]]:
     """One closed-loop run of ``controller`` on ``scenario``: its trajectory and its record."""
     policy, argmax = _models(setup)

@@ -10,7 +10,7 @@ import numpy as np
 
 from ctxcore.objectives.cav.table2.controllers import (
     Controller,
-    EvalSetup,
+    Table2Setup,
     default_controllers,
     run_one,
 )
@@ -86,7 +86,7 @@ def pick_styles(scenarios: Sequence[Scenario]) -> list[tuple[str, Scenario]]:
     return chosen
 
 
-def trajectory_figures(setup: EvalSetup, scenarios: Sequence[Scenario], out: Path,
+def trajectory_figures(setup: Table2Setup, scenarios: Sequence[Scenario], out: Path,
                        controller: Controller | None = None) -> list[Path]:
     """Position/speed profiles (``cav/plot.py``) of four runs with different HDV styles."""
     from ctxcore.objectives.cav.plot import plot_trajectory

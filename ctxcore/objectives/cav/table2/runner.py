@@ -23,7 +23,7 @@ from ctxcore.errors import ObjectiveError
 from ctxcore.executors import Batch, BatchOutcome, Executor, InProcessExecutor, Run
 from ctxcore.objectives.cav.table2.controllers import (
     Controller,
-    EvalSetup,
+    Table2Setup,
     default_controllers,
     run_one,
 )
@@ -48,7 +48,7 @@ CONTROLLERS = {c.name: c for c in default_controllers(with_surrogate=True)}
 class Table2RunParams(BaseModel):
     """The params of :data:`OBJECTIVE`: a shared setup's key and a controller of the table."""
 
-    setup: str = Field(pattern=r"^[0-9a-f]{20}$", description="key of the shared EvalSetup")
+    setup: str = Field(pattern=r"^[0-9a-f]{20}$", description="key of the shared Table2Setup")
     controller: Literal[tuple(CONTROLLERS)]  # type: ignore[valid-type]
 
 
@@ -59,7 +59,7 @@ class Table2Run:
     picks it). Returns the run's record flattened to floats (without its scenario index, which
     only the caller knows)."""
 
-    setup: EvalSetup
+    setup: Table2Setup
     controller: Controller
 
     def __call__(self, z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
@@ -76,10 +76,10 @@ def make_table2_run(setup: str, controller: str) -> Table2Run:
     from ctxcore import shared
 
     payload = shared.load(setup)
-    return Table2Run(EvalSetup(**payload), CONTROLLERS[controller])
+    return Table2Run(Table2Setup(**payload), CONTROLLERS[controller])
 
 
-def setup_payload(setup: EvalSetup) -> dict[str, Any]:
+def setup_payload(setup: Table2Setup) -> dict[str, Any]:
     """What :meth:`Executor.share` sends of a setup (its key is recomputed on the worker)."""
     d = asdict(setup)
     del d["key"]
@@ -87,8 +87,8 @@ def setup_payload(setup: EvalSetup) -> dict[str, Any]:
 
 
 @dataclass
-class Progress:
-    """What :func:`run_evaluation` reports after each stored batch."""
+class Table2Progress:
+    """What :func:`run_table2` reports after each stored batch."""
 
     done: int
     total: int
@@ -125,10 +125,10 @@ class _JsonlSink:
         """Logged by the runner; nothing to keep."""
 
 
-def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, out: Path, *,
+def run_table2(setup: Table2Setup, controllers: Sequence[Controller], n: int, out: Path, *,
                    executor: Executor | None = None, batch_size: int = 2,
                    max_new_runs: int | None = None,
-                   on_progress: Callable[[Progress], None] | None = None,
+                   on_progress: Callable[[Table2Progress], None] | None = None,
                    meta: Mapping[str, Any] | None = None,
                    should_stop: Callable[[], bool] | None = None, attempts: int = 3,
                    ) -> dict[tuple[str, int], dict[str, Any]]:
@@ -191,10 +191,10 @@ def run_evaluation(setup: EvalSetup, controllers: Sequence[Controller], n: int, 
         nonlocal new
         new += k
         if on_progress:
-            on_progress(Progress(skipped + new, total, new, skipped))
+            on_progress(Table2Progress(skipped + new, total, new, skipped))
 
     if on_progress:
-        on_progress(Progress(skipped, total, 0, skipped))
+        on_progress(Table2Progress(skipped, total, 0, skipped))
     runner = BatchRunner(ex, attempts=attempts, window=max(1, 2 * ex.parallelism),
                          should_stop=should_stop)
     with runs_path.open("a") as fh:
