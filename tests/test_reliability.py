@@ -112,10 +112,11 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
         time.sleep(interval)
 
 
-def start_worker(broker: str, log: Path, extra: dict[str, str] | None = None
-                 ) -> subprocess.Popen[bytes]:
-    """``ctx worker -c 1`` (prefork: one child runs the tasks), ready to take tasks."""
-    proc = start_process([CTX, "worker", "-c", "1", "-n", f"rel-{uuid.uuid4().hex[:6]}@%h"],
+def start_worker(broker: str, log: Path, extra: dict[str, str] | None = None,
+                 concurrency: int = 1) -> subprocess.Popen[bytes]:
+    """``ctx worker -c N`` (prefork: N children run the tasks), ready to take tasks."""
+    proc = start_process([CTX, "worker", "-c", str(concurrency), "-n",
+                          f"rel-{uuid.uuid4().hex[:6]}@%h"],
                          {**ENV, "CTX_BROKER_URL": broker, **(extra or {})}, log)
     deadline = time.monotonic() + 90
     while b"ready." not in log.read_bytes():
@@ -193,6 +194,46 @@ def test_killed_worker_batch_is_redelivered(pg_url: str, broker: str, marks: Pat
     assert all(b.attempts == 1 for b in batches)
     assert str(victim) not in " ".join(b.worker or "" for b in batches)
     assert worker.poll() is None  # the worker's main process survived and went on
+
+
+# -- 1b. a whole worker host is lost --------------------------------------------------------
+@pytest.mark.timeout(240)
+def test_lost_worker_host_is_resubmitted_within_a_minute(pg_url: str, broker: str,  # noqa: F811
+                                                         marks: Path, process_group,  # noqa: F811
+                                                         tmp_path: Path) -> None:
+    """Default settings (no visibility or batch timeout): the worker's whole process group is
+    SIGKILLed mid-batch, as a machine that died; a fresh worker is started. The batches the
+    dead worker held are failed by its expired heartbeat and resubmitted within 60 s; the
+    study completes with the evaluations of an undisturbed run, nothing stored twice."""
+    import datetime as dt
+
+    env = {"CTX_TEST_SLEEP": "1.0"}
+    worker = start_worker(broker, tmp_path / "worker.log", env, concurrency=2)
+    process_group.append(worker)
+    settings = Settings(database_url=pg_url, broker_url=broker, objective_modules=MODULE)
+    assert settings.batch_timeout is None and settings.visibility_timeout >= 3600  # defaults
+    with TestClient(create_app(settings)) as client:
+        sid = client.post("/studies", json=SPEC).json()["id"]
+        wait_for(lambda: client.get(f"/studies/{sid}").json()["progress"]["evaluations"] >= 4, 120,
+                 "4 evaluations")
+        seen = len(_pids(marks))
+        wait_for(lambda: len(_pids(marks)) > seen, 30, "a batch of the 5th evaluation to start")
+        killed_at = dt.datetime.now(dt.UTC)
+        kill(worker)
+        process_group.append(start_worker(broker, tmp_path / "worker2.log", env, 2))
+        body = wait_status(client, sid, timeout=150)
+        assert body["status"] == "completed", body
+        evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    ref = reference(SPEC)
+    assert_same_evaluations(evs, ref)
+    batches = stored_once(pg_url, len(ref.evaluations), 2)
+    again = [b for b in batches if b.attempts == 2]
+    assert again and all(b.attempts in (1, 2) for b in batches)
+    for b in again:  # resubmitted within a minute of the kill, whatever the visibility timeout
+        started = b.started_at if b.started_at.tzinfo else b.started_at.replace(tzinfo=dt.UTC)
+        delay = (started - killed_at).total_seconds()
+        print(f"batch {b.batch_index} resubmitted {delay:.1f} s after the kill")  # for the docs
+        assert 0 < delay < 60, (started, killed_at)
 
 
 # -- 2. the API process dies mid-study ---------------------------------------------------------

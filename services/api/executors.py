@@ -19,7 +19,7 @@ from concurrent import futures
 from typing import Any
 
 from ctxcore import shared
-from ctxcore.errors import BatchLost, ExecutorUnavailable, ObjectiveError
+from ctxcore.errors import BatchLost, ExecutorUnavailable, ObjectiveError, WorkerLost
 from ctxcore.executors import (
     Batch,
     BatchOutcome,
@@ -29,14 +29,13 @@ from ctxcore.executors import (
 )
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.api.settings import Settings
+from services.keys import HEARTBEAT_TTL, SHARED_PREFIX, SHARED_TTL, alive_key, node_key
 
 log = logging.getLogger("ctx.executors")
 
 TASK_NAME = "ctx.run_batch"
-#: Redis key prefix of payloads shared with the workers (``Executor.share``).
-SHARED_PREFIX = "ctx-shared-"
-#: Seconds a shared payload stays in Redis (longer than any evaluation; re-shared on each start).
-SHARED_TTL = 7 * 24 * 3600
+#: Seconds between two checks of the pending tasks' worker heartbeats.
+LIVENESS_CHECK = 5.0
 
 
 def _is_connection_error(exc: BaseException) -> bool:
@@ -188,7 +187,7 @@ class CeleryExecutor(Executor):
     def _wait(self) -> None:
         pubsub = None
         outage: set[str] = set()
-        last_sweep = time.monotonic()
+        last_sweep = last_liveness = time.monotonic()
         while not self._closed.is_set():
             try:
                 if pubsub is None:
@@ -213,6 +212,9 @@ class CeleryExecutor(Executor):
                     with self._lock:
                         ids = list(self._pending)
                     self._sweep(ids, pubsub)
+                if time.monotonic() - last_liveness > LIVENESS_CHECK:
+                    last_liveness = time.monotonic()
+                    self._check_liveness()
             except Exception as exc:  # noqa: BLE001 - the waiter must outlive any hiccup
                 if not _is_connection_error(exc):
                     log.exception("result waiter step failed")
@@ -257,6 +259,32 @@ class CeleryExecutor(Executor):
                                  strict=True):
             if data is not None:
                 self._handle(task_id, data, pubsub)
+
+    def _check_liveness(self) -> None:
+        """Fail the pending tasks whose worker node stopped its heartbeat (services/keys.py):
+        a lost worker host, found within ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds."""
+        with self._lock:
+            ids = list(self._pending)
+        if not ids:
+            return
+        client = self.backend.client
+        nodes = {t: n.decode() for t, n in zip(ids, client.mget([node_key(t) for t in ids]),
+                                                strict=True) if n is not None}
+        names = sorted(set(nodes.values()))
+        if not names:
+            return
+        alive = {n for n, a in zip(names, client.mget([alive_key(n) for n in names]),
+                                   strict=True) if a is not None}
+        lost = [(t, n) for t, n in nodes.items() if n not in alive]
+        for task_id, node in lost:
+            with self._lock:
+                fut = self._pending.pop(task_id, None)
+            self._requests.put(("revoke", task_id))  # its redelivery, hours later, is skipped
+            if fut is not None and not fut.done():
+                log.warning("task %s lost with worker %s (no heartbeat for %d s)", task_id, node,
+                            HEARTBEAT_TTL)
+                fut.set_exception(WorkerLost(f"worker {node} stopped its heartbeat (lost "
+                                             f"for more than {HEARTBEAT_TTL} s)"))
 
     def _fail_lost(self, ids: set[str]) -> None:
         with self._lock:

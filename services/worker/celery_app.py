@@ -25,7 +25,8 @@ VISIBILITY_TIMEOUT = _settings.visibility_timeout
 broker_url = _settings.broker_url or DEFAULT_BROKER_URL
 result_backend = _settings.result_backend or broker_url
 
-app = Celery("ctx", broker=broker_url, backend=result_backend, include=["services.worker.tasks"])
+app = Celery("ctx", broker=broker_url, backend=result_backend,
+             include=["services.worker.tasks", "services.worker.liveness"])
 app.conf.update(
     task_serializer="json",
     result_serializer="json",

@@ -11,10 +11,8 @@ from ctxcore import shared
 from ctxcore.errors import ObjectiveError
 from ctxcore.executors import Batch, Run, run_batch
 from ctxcore.objectives.registry import ObjectiveHandle
+from services.keys import SHARED_PREFIX
 from services.worker.celery_app import app
-
-#: Must match ``services.api.executors.SHARED_PREFIX`` (the client writes, the worker reads).
-SHARED_PREFIX = "ctx-shared-"
 
 
 def _load_shared(key: str) -> str | bytes | None:

@@ -1,0 +1,36 @@
+"""Redis key names shared by the Celery client (``services/api/executors.py``) and the workers
+(``services/worker/``), so that neither imports the other.
+
+* ``ctx-shared-KEY``: a payload shared with the workers (``Executor.share``), for
+  :data:`SHARED_TTL` seconds.
+* ``ctx-alive-NODE``: a worker's heartbeat, rewritten every :data:`HEARTBEAT` seconds by the
+  worker's main process and expiring after :data:`HEARTBEAT_TTL`: a worker host that died (its
+  whole process group killed, its machine gone) stops rewriting it.
+* ``ctx-node-TASK``: the worker node that received a task (written when the task reaches it).
+
+A pending task whose node's heartbeat has expired was lost with its worker: the client fails it
+(:class:`~ctxcore.errors.WorkerLost`), and the batch runner resubmits it, without waiting for
+Redis's visibility timeout (6 h by default) to redeliver it.
+"""
+
+from __future__ import annotations
+
+SHARED_PREFIX = "ctx-shared-"
+SHARED_TTL = 7 * 24 * 3600
+
+ALIVE_PREFIX = "ctx-alive-"
+NODE_PREFIX = "ctx-node-"
+#: Seconds between two heartbeats of a worker.
+HEARTBEAT = 5.0
+#: Seconds after the last heartbeat when a worker counts as lost (three missed beats).
+HEARTBEAT_TTL = 15
+#: Seconds a task's node record is kept (longer than any batch).
+NODE_TTL = 24 * 3600
+
+
+def alive_key(node: str) -> str:
+    return ALIVE_PREFIX + node
+
+
+def node_key(task_id: str) -> str:
+    return NODE_PREFIX + task_id

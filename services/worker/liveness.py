@@ -1,0 +1,46 @@
+"""Worker liveness: a heartbeat of the worker's main process and a record of which node
+received each task (the key names and the rule are in :mod:`services.keys`)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+from celery.signals import task_received, worker_ready, worker_shutdown
+
+from services.keys import HEARTBEAT, HEARTBEAT_TTL, NODE_TTL, alive_key, node_key
+from services.worker.celery_app import app
+
+log = logging.getLogger("ctx.worker")
+_stop = threading.Event()
+
+
+def _beat(node: str) -> None:
+    client = app.backend.client
+    while True:
+        try:
+            client.set(alive_key(node), "1", ex=HEARTBEAT_TTL)
+        except Exception as exc:  # noqa: BLE001 - the backend may be away for a while
+            log.warning("heartbeat not written: %s", exc)
+        if _stop.wait(HEARTBEAT):
+            return
+
+
+@worker_ready.connect
+def _start_heartbeat(sender: Any = None, **_: Any) -> None:
+    node = sender.hostname  # the consumer's node name, e.g. ctx-123@host
+    threading.Thread(target=_beat, args=(node,), name="ctx-heartbeat", daemon=True).start()
+
+
+@worker_shutdown.connect
+def _stop_heartbeat(**_: Any) -> None:
+    _stop.set()
+
+
+@task_received.connect
+def _record_node(request: Any = None, **_: Any) -> None:
+    try:
+        app.backend.client.set(node_key(request.id), request.hostname, ex=NODE_TTL)
+    except Exception as exc:  # noqa: BLE001 - a lost record only delays detection
+        log.warning("node of task %s not recorded: %s", getattr(request, "id", "?"), exc)
