@@ -146,6 +146,7 @@ class StudyRunner(threading.Thread):
                 self.store.release_lease(self.study_id, owner)
         finally:
             self.orch._forget(self)
+            self.orch._after_runner(self)
 
     def _take_lease(self) -> bool:
         """Take the lease, waiting up to a lease period for a live holder to let go."""
@@ -172,6 +173,9 @@ class StudyRunner(threading.Thread):
         best = self._best(spec, driver)
         while not self.stop_event.is_set():
             status = self.store.status_of(self.study_id)
+            if status == "queued" and self.store.transition(self.study_id, ("queued",),
+                                                            "running"):
+                status = "running"  # paused and resumed during the last evaluation: go on
             if status != "running":
                 return  # paused or cancelled (or failed by another hand)
             with _MODEL_LOCK:
@@ -341,6 +345,18 @@ class Orchestrator:
         with self._lock:
             if self._runners.get(runner.study_id) is runner:
                 del self._runners[runner.study_id]
+
+    def _after_runner(self, runner: StudyRunner) -> None:
+        """A runner has stopped: if its study was resumed while it was stopping (``drive``
+        found it still alive and returned it), drive the study again now rather than at the
+        supervisor's next scan (never, with scanning off)."""
+        if self._closing.is_set() or runner.stop_event.is_set():
+            return
+        try:
+            if self.store.status_of(runner.study_id) == "queued":
+                self.drive(runner.study_id)
+        except Exception:  # noqa: BLE001 - the supervisor's scan is the fallback
+            log.exception("study %s: could not restart its runner", runner.study_id)
 
     def resume_all(self) -> list[str]:
         """Drive every active study whose lease is free, expired, or held by a dead process."""
