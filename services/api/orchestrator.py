@@ -25,6 +25,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -95,15 +96,68 @@ def restore_driver(store: Store, study_id: str, spec: StudySpec) -> StudyDriver:
         return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
 
 
+def is_transient(exc: BaseException) -> bool:
+    """A database error worth retrying: the connection was lost or refused (a restart, a
+    network drop, a failover) or SQLite was locked; not a bug or a constraint violation."""
+    from sqlalchemy import exc as sa
+
+    if isinstance(exc, sa.DBAPIError) and exc.connection_invalidated:
+        return True
+    return isinstance(exc, sa.OperationalError | sa.InterfaceError)
+
+
+class DatabaseAway(Exception):
+    """The database stayed unreachable for longer than the runner's patience."""
+
+
+class _PatientStore:
+    """The store as a study's runner sees it: every call that fails with a transient database
+    error is retried with backoff (0.5 s doubling to 5 s) for up to ``patience`` seconds, so a
+    database restart neither fails the study nor loses a batch result (the runner holds it
+    until it is stored). Past ``patience`` (or once the runner is told to stop) the call raises
+    :class:`DatabaseAway`; the runner then stops without touching the study, its lease expires
+    and the supervisor of whichever orchestrator reaches the database first resumes it."""
+
+    def __init__(self, store: Store, patience: float | None, stop: threading.Event) -> None:
+        self._store, self._patience, self._stop = store, patience, stop
+
+    def __getattr__(self, name: str) -> Any:
+        fn = getattr(self._store, name)
+        if not callable(fn):
+            return fn
+
+        def patient(*args: Any, **kwargs: Any) -> Any:
+            t0, delay = time.monotonic(), 0.5
+            while True:
+                try:
+                    return fn(*args, **kwargs)
+                except Exception as exc:
+                    if not is_transient(exc):
+                        raise
+                    waited = time.monotonic() - t0
+                    if self._patience is not None and waited > self._patience:
+                        raise DatabaseAway(f"database unreachable for {waited:.0f} s") from exc
+                    log.warning("store.%s: database unreachable (%s); retrying in %.1f s", name,
+                                type(exc).__name__, delay)
+                    if self._stop.wait(delay):
+                        raise DatabaseAway("stopped while the database was unreachable") \
+                            from exc
+                    delay = min(5.0, delay * 2)
+
+        return patient
+
+
 class StudyRunner(threading.Thread):
     """Drives one study in a background thread (see the module docstring)."""
 
     def __init__(self, orchestrator: Orchestrator, study_id: str) -> None:
         super().__init__(name=f"ctx-study-{study_id[:8]}", daemon=True)
         self.orch = orchestrator
-        self.store = orchestrator.store
         self.study_id = study_id
         self.stop_event = threading.Event()
+        # nobody else resumes a study when orphan scanning is off (``ctx run``): wait forever
+        self.store: Any = _PatientStore(orchestrator.store, orchestrator.db_patience
+                                        if orchestrator.scan_orphans else None, self.stop_event)
         self.stop_reason: str | None = None
         self._cancel_checked = 0.0
         self.batch_runner = BatchRunner(orchestrator.executor,
@@ -134,6 +188,8 @@ class StudyRunner(threading.Thread):
                 return
             try:
                 self._drive()
+            except DatabaseAway as exc:  # the study stays as it is; its lease expires
+                log.warning("study %s: runner stopped, %s", self.study_id, exc)
             except Exception as exc:  # noqa: BLE001 - any failure ends the study, with its reason
                 msg = str(exc) if isinstance(exc, CtxError | StudyFailed) else \
                     f"{type(exc).__name__}: {exc}"
@@ -143,7 +199,10 @@ class StudyRunner(threading.Thread):
                     log.exception("study %s failed", self.study_id)
                     self.store.transition(self.study_id, ACTIVE_STATUSES, "failed", error=msg)
             finally:
-                self.store.release_lease(self.study_id, owner)
+                try:
+                    self.orch.store.release_lease(self.study_id, owner)
+                except Exception as exc:  # noqa: BLE001 - the database is away: it expires
+                    log.warning("study %s: lease not released (%s)", self.study_id, exc)
         finally:
             self.orch._forget(self)
             self.orch._after_runner(self)
@@ -282,7 +341,7 @@ class Orchestrator:
     def __init__(self, store: Store, executor: Executor, *, lease_ttl: float = 30.0,
                  batch_attempts: int = 3, batch_timeout: float | None = None,
                  owner: str | None = None, scan_orphans: bool = True,
-                 passive: bool = False) -> None:
+                 passive: bool = False, db_patience: float | None = None) -> None:
         self.store = store
         self.executor = executor
         self.lease_ttl = lease_ttl
@@ -293,6 +352,9 @@ class Orchestrator:
         #: A passive orchestrator (a serving-only replica) never drives a study.
         self.passive = passive
         self.scan_orphans = scan_orphans and not passive
+        #: Seconds a runner retries a transient database error before it stops (default:
+        #: twice the lease TTL; the study is resumed by a supervisor once the database is back).
+        self.db_patience = 2 * lease_ttl if db_patience is None else db_patience
         self._runners: dict[str, StudyRunner] = {}
         self._lock = threading.Lock()
         self._closing = threading.Event()
