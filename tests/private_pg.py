@@ -63,7 +63,7 @@ class PrivatePostgres:
                 return
             except psycopg.OperationalError:
                 if self.proc.poll() is not None or time.monotonic() > deadline:
-                    raise AssertionError("private PostgreSQL did not start: "
+                    raise AssertionError("private PostgreSQL did not start: "  # noqa: B904
                                          + (self.dir / "postgres.log").read_text()[-2000:])
                 time.sleep(0.2)
 
