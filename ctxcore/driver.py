@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from functools import wraps
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -32,7 +34,7 @@ from ctxcore.models.solution import SolutionModel
 from ctxcore.models.surrogate import ConstraintModel, Surrogate
 from ctxcore.outcomes import bound, outcome
 from ctxcore.policy import Policy
-from ctxcore.seeding import derive, sobol
+from ctxcore.seeding import TORCH_STATE_LOCK, derive, sobol
 from ctxcore.spec import StudySpec
 
 CHECKPOINT_FORMAT = 1
@@ -40,6 +42,19 @@ CHECKPOINT_FORMAT = 1
 #: Candidate contexts and z of ``outer.sampling: regret``.
 REGRET_CONTEXTS, REGRET_Z = 128, 128
 
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _holding_torch_state(fn: F) -> F:
+    """Run a whole driver step under :data:`ctxcore.seeding.TORCH_STATE_LOCK` (one GP thread
+    per process), so two studies stepped from two threads never interleave their model work."""
+    @wraps(fn)
+    def step(*args: Any, **kwargs: Any) -> Any:
+        with TORCH_STATE_LOCK:
+            return fn(*args, **kwargs)
+    return step  # type: ignore[return-value]
 
 @dataclass(frozen=True)
 class Request:
@@ -158,6 +173,7 @@ class StudyDriver:
         return len(self.solutions)
 
     # -- ask -------------------------------------------------------------------------------
+    @_holding_torch_state
     def ask(self) -> Request | None:
         """The next request, or ``None`` when the study is complete. Idempotent until told."""
         if self.done:
@@ -281,6 +297,7 @@ class StudyDriver:
         return self.contexts.from_unit(grid[int(np.argmax(dist))])
 
     # -- tell ------------------------------------------------------------------------------
+    @_holding_torch_state
     def tell(self, request: Request, value: float | None, variance: float | None = None,
              metrics: dict[str, Any] | None = None) -> TellResult:
         """Record the value of the pending request (``None``: the evaluation failed and its
@@ -400,6 +417,7 @@ class StudyDriver:
         }
 
     @classmethod
+    @_holding_torch_state
     def restore(cls, spec: StudySpec, observations: list[Observation],
                 checkpoint: dict[str, Any] | None = None,
                 study_id: str | None = None) -> StudyDriver:

@@ -24,11 +24,13 @@ which picks one of the three from its settings in one factory.
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing as mp
 import os
 import signal
 import socket
 import tempfile
+import threading
 import time
 import traceback
 from abc import ABC, abstractmethod
@@ -41,7 +43,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ctxcore import shared
-from ctxcore.errors import ObjectiveError, WorkerLost
+from ctxcore.errors import BatchLost, ObjectiveError, WorkerLost
 from ctxcore.objectives.registry import normalize_result
 
 RunResult = dict[str, float]
@@ -172,6 +174,11 @@ class Executor(ABC):
     def close(self) -> None:
         """Release the workers; pending futures are cancelled."""
 
+    def abandon(self, fut: futures.Future[BatchOutcome]) -> None:
+        """The runner gave up on this batch (it ran past its timeout): stop it if possible.
+        By default the future is cancelled (a batch that has not started never runs)."""
+        fut.cancel()
+
     def message_sizes(self) -> list[int]:
         """Bytes of each batch message sent to remote workers so far (none for local ones)."""
         return []
@@ -209,22 +216,35 @@ def _no_objective(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
     raise AssertionError("an empty batch has no runs")
 
 
-def _init_pool_worker(shared_dir: str) -> None:
+def _init_pool_worker(shared_dir: str, started: Any = None) -> None:
     """Pool workers ignore Ctrl-C: the terminal sends SIGINT to the whole process group, and
     only the parent should react (stop submitting, keep what is stored); a child killed by it
     would print a traceback and break the pool. The parent's shutdown still ends the children.
-    They read shared payloads from the pool's directory."""
+    They read shared payloads from the pool's directory, and report each batch they start on
+    ``started``."""
+    global _START_QUEUE
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     shared.add_loader(shared.DirectoryStore(shared_dir))
+    _START_QUEUE = started
 
 
 class ProcessPoolExecutor(Executor):
     """A local pool of worker processes (the embedded default).
 
     Workers start with ``spawn`` (a forked torch process can deadlock in its thread pools) and
-    build each objective once (see :class:`~ctxcore.objectives.registry.ObjectiveHandle`). A
-    batch lost with a dead worker fails with :class:`~ctxcore.errors.WorkerLost` and the pool
-    is replaced, so the runner's resubmission lands on live processes.
+    build each objective once (see :class:`~ctxcore.objectives.registry.ObjectiveHandle`).
+
+    A batch's future turns *running* when a worker process starts it (the process reports its
+    pid on a queue), so the runner's timeout counts from the start of execution, not from when
+    the pool queued it. :meth:`abandon` of a started batch kills its process (a hung run does not
+    keep it), which breaks the pool: it is replaced, and the other batches it held fail with
+    :class:`~ctxcore.errors.BatchLost` (resubmitted without counting: they were not at fault).
+    A worker that dies by itself fails the batches it held with
+    :class:`~ctxcore.errors.WorkerLost` (a counted attempt) and the pool is replaced too.
+
+    Why by hand: ``concurrent.futures.ProcessPoolExecutor`` reports a batch as running as soon as
+    it enters the call queue, cannot cancel a running call, and its ``shutdown`` waits for a hung
+    one forever; the start report, the kill and :meth:`close`'s terminate fill those gaps.
     """
 
     def __init__(self, workers: int | None = None) -> None:
@@ -232,15 +252,22 @@ class ProcessPoolExecutor(Executor):
         self._shared_dir = tempfile.TemporaryDirectory(prefix="ctx-shared-")
         self._store = shared.DirectoryStore(self._shared_dir.name)
         self._closed = False
+        self._lock = threading.Lock()
+        self._ctx = mp.get_context("spawn")
+        self._started: Any = self._ctx.SimpleQueue()  # (token, pid) from the workers
+        self._tokens = itertools.count(1)
+        self._flight: dict[int, _PoolBatch] = {}
+        self._killed_pools: set[int] = set()
         self._pool = self._new_pool()
+        self._listener = threading.Thread(target=self._listen, name="ctx-pool-starts",
+                                          daemon=True)
+        self._listener.start()
         self._start_processes()
 
     def _start_processes(self) -> None:
         """Start every pool process now, with SIGINT ignored (an ignored signal stays ignored
         in the spawned interpreter until its initializer runs), so that a Ctrl-C on the
         terminal reaches only the parent: a child killed by it would break the pool."""
-        import threading
-
         main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
         try:
@@ -251,43 +278,92 @@ class ProcessPoolExecutor(Executor):
                 signal.signal(signal.SIGINT, previous)
 
     def _new_pool(self) -> futures.ProcessPoolExecutor:
-        return futures.ProcessPoolExecutor(max_workers=self.parallelism,
-                                           mp_context=mp.get_context("spawn"),
+        return futures.ProcessPoolExecutor(max_workers=self.parallelism, mp_context=self._ctx,
                                            initializer=_init_pool_worker,
-                                           initargs=(self._shared_dir.name,))
+                                           initargs=(self._shared_dir.name, self._started))
 
     def _replace_pool(self, broken: futures.ProcessPoolExecutor) -> None:
-        if self._pool is broken and not self._closed:
-            broken.shutdown(wait=False, cancel_futures=True)
-            self._pool = self._new_pool()
+        with self._lock:
+            if self._pool is broken and not self._closed:
+                broken.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+
+    def _listen(self) -> None:
+        while True:
+            msg = self._started.get()
+            if msg is None:
+                return
+            token, pid = msg
+            with self._lock:
+                item = self._flight.get(token)
+                if item is None:
+                    continue
+                item.pid = pid
+                if not item.outer.done() and not item.outer.running():
+                    item.outer.set_running_or_notify_cancel()
 
     def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
-        pool = self._pool
+        token = next(self._tokens)
+        outer: futures.Future[BatchOutcome] = futures.Future()
+        with self._lock:
+            pool = self._pool
         try:
-            inner = pool.submit(run_batch, batch)
+            inner = pool.submit(_run_reporting, token, batch)
         except BrokenProcessPool:
             # A worker died (killed, out of memory) before this submit: start a fresh pool.
             self._replace_pool(pool)
-            pool = self._pool
-            inner = pool.submit(run_batch, batch)
-        outer: futures.Future[BatchOutcome] = futures.Future()
-        # Running from the moment the pool takes it (its call queue), as the pool's own future
-        # says: the pool cannot tell when a child starts a batch.
-        outer.set_running_or_notify_cancel()
+            with self._lock:
+                pool = self._pool
+            inner = pool.submit(_run_reporting, token, batch)
+        item = _PoolBatch(outer, inner, pool)
+        with self._lock:
+            self._flight[token] = item
 
         def relay(f: futures.Future[BatchOutcome]) -> None:
+            with self._lock:
+                self._flight.pop(token, None)
+                killed_here = id(pool) in self._killed_pools
             exc = None if f.cancelled() else f.exception()
-            if f.cancelled() or isinstance(exc, BrokenProcessPool):
+            broken = f.cancelled() or isinstance(exc, BrokenProcessPool)
+            if broken:
                 self._replace_pool(pool)
-                outer.set_exception(WorkerLost(f"a worker process of the local pool died: {exc}"
-                                               if exc else "the local pool was shut down"))
-            elif exc is not None:
-                outer.set_exception(exc)
-            else:
-                outer.set_result(f.result())
+            with self._lock:  # the listener may be setting it running
+                if outer.done():
+                    return
+                if broken and killed_here:
+                    outer.set_exception(BatchLost("its worker pool was restarted to stop a "
+                                                  "batch that ran past its timeout"))
+                elif broken:
+                    outer.set_exception(WorkerLost(
+                        f"a worker process of the local pool died: {exc}" if exc else
+                        "the local pool was shut down"))
+                elif exc is not None:
+                    outer.set_exception(exc)
+                else:
+                    outer.set_result(f.result())
 
         inner.add_done_callback(relay)
+        outer.add_done_callback(lambda o: o.cancelled() and inner.cancel())
         return outer
+
+    def abandon(self, fut: futures.Future[BatchOutcome]) -> None:
+        """Stop a batch the runner gave up on: kill its process if it started, else cancel
+        it. Its future fails (it is no longer awaited)."""
+        with self._lock:
+            item = next((i for i in self._flight.values() if i.outer is fut), None)
+            if item is None or item.pid is None:
+                pid = None
+            else:
+                pid = item.pid
+                self._killed_pools.add(id(item.pool))
+        if pid is None:
+            fut.cancel()
+            return
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self._replace_pool(item.pool)  # what is submitted from now on goes to live processes
 
     def share(self, payload: Any) -> str:
         shared.put(payload)  # the in-process objective of the same key reads it too
@@ -297,9 +373,39 @@ class ProcessPoolExecutor(Executor):
         return "local"
 
     def close(self) -> None:
-        self._closed = True
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            self._closed = True
+            pool = self._pool
+        # the pool's own shutdown would wait for a hung run forever: stop its processes
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            p.terminate()
+        for p in processes:
+            p.join(5)
+        self._started.put(None)
+        self._listener.join(5)
         self._shared_dir.cleanup()
+
+
+@dataclass
+class _PoolBatch:
+    """A batch in the local pool: the future handed out, the pool's, its pool, its process."""
+
+    outer: futures.Future[BatchOutcome]
+    inner: futures.Future[BatchOutcome]
+    pool: futures.ProcessPoolExecutor
+    pid: int | None = None
+
+
+_START_QUEUE: Any = None
+
+
+def _run_reporting(token: int, batch: Batch) -> BatchOutcome:
+    """A pool worker's call: report ``(token, pid)`` when the batch starts, then run it."""
+    if _START_QUEUE is not None and batch.runs:
+        _START_QUEUE.put((token, os.getpid()))
+    return run_batch(batch)
 
 
 def make_local_executor(workers: int | None) -> Executor:

@@ -171,7 +171,7 @@ class BatchRunner:
                         if item.started is None and (fut.running() or fut.done()):
                             item.started = now
                         if item.started is not None and now - item.started > self.timeout:
-                            fut.cancel()
+                            self.executor.abandon(fut)
                             del flight[fut]
                             failed.append((item, f"batch timed out after {self.timeout:g} s"))
                 for item, why in failed:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -27,6 +28,16 @@ def derive(seed: int, tag: str, *position: int) -> int:
     return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
 
+#: One GP thread per process. torch's default dtype, its intra-op thread count and its global
+#: generator are process-wide, and the model code sets all three (``float64()``, ``exact()``,
+#: :func:`torch_seed`); two threads doing model work at once would change each other's dtype
+#: and draws, hence their requests. Every model block holds this re-entrant lock (the driver's
+#: ``ask``/``tell``/``restore`` hold it for a whole step), so any caller — the orchestrator's
+#: runners, a REST handler rebuilding a surrogate, user code with threads — is serialized here.
+#: Simulations never take it.
+TORCH_STATE_LOCK = threading.RLock()
+
+
 @contextmanager
 def torch_seed(seed: int) -> Iterator[None]:
     """Run a block with torch's global generator seeded, restoring the previous state after.
@@ -37,7 +48,7 @@ def torch_seed(seed: int) -> Iterator[None]:
     """
     import torch
 
-    with torch.random.fork_rng(devices=[]):
+    with TORCH_STATE_LOCK, torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
 

@@ -123,13 +123,61 @@ def _sleepy(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
     return float(seed)
 
 
-def test_a_batch_running_past_the_timeout_is_a_failed_attempt():
-    with ProcessPoolExecutor(1) as pool:
+def _pid_after(z: np.ndarray, theta: np.ndarray, seed: int) -> float:
+    import os
+
+    time.sleep(float(z[0]))
+    return float(os.getpid())
+
+
+def test_a_hung_batch_is_timed_out_from_its_start_and_its_process_killed():
+    """One worker; a hung batch (60 s) queued behind a 0.8 s one, timeout 1.5 s. The timeout
+    counts from the start of each batch: the first (0.8 s of running) passes although it was
+    queued with the second; the hung one fails after 1.5 s of running, its process is killed
+    (it does not keep the pool), and the pool runs the next batch at once; closing is quick."""
+    import os
+
+    pool = ProcessPoolExecutor(1)
+    try:
+        quick = Job(0, Batch(_pid_after, (Run((0.8,), (0.0,), 1),)))
+        hung = Job(1, Batch(_pid_after, (Run((60.0,), (0.0,), 2),)))
         sink: MemorySink[int] = MemorySink()
-        job = Job(0, Batch(_sleepy, (Run((3.0,), (0.0,), 7),)))
-        with pytest.raises(RunFailed, match=r"batch 0 failed 1 times; last: batch timed out "
-                                            r"after 0.5 s"):
-            BatchRunner(pool, attempts=1, timeout=0.5, poll=0.05).run([job], sink)
+        t0 = time.monotonic()
+        with pytest.raises(RunFailed, match=r"batch 1 failed 1 times; last: batch timed out "
+                                            r"after 1.5 s"):
+            BatchRunner(pool, attempts=1, timeout=1.5, poll=0.05).run([quick, hung], sink)
+        assert time.monotonic() - t0 < 10
+        first_pid = int(sink.outcomes[0].runs[0]["value"])  # the hung batch ran in this process
+        deadline = time.monotonic() + 10
+        while True:  # killed (a zombie until the pool reaps it counts as gone)
+            try:
+                with open(f"/proc/{first_pid}/stat") as fh:
+                    gone = fh.read().split()[2] == "Z"
+            except FileNotFoundError:
+                gone = True
+            if gone or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert gone, "the hung batch's process is still running"
+        out = pool.submit(Batch(_pid_after, (Run((0.0,), (0.0,), 3),))).result(60)
+        assert int(out.runs[0]["value"]) != first_pid  # a fresh process of the new pool
+    finally:
+        t1 = time.monotonic()
+        pool.close()
+    assert time.monotonic() - t1 < 10
+    assert os.getpid() != first_pid
+
+
+def test_close_does_not_wait_for_a_hung_batch():
+    pool = ProcessPoolExecutor(1)
+    fut = pool.submit(Batch(_pid_after, (Run((60.0,), (0.0,), 1),)))
+    t0 = time.monotonic()
+    while not fut.running():
+        assert time.monotonic() - t0 < 30
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    pool.close()
+    assert time.monotonic() - t0 < 10
 
 
 def test_an_objective_error_from_a_process_pool_names_the_seed():

@@ -18,7 +18,7 @@ from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.warnings import NumericalWarning
 
 from ctxcore.config import settings
-from ctxcore.seeding import torch_seed
+from ctxcore.seeding import TORCH_STATE_LOCK, torch_seed
 
 DTYPE = torch.float64
 
@@ -38,21 +38,23 @@ def exact() -> Iterator[None]:
     Our GPs hold at most a few thousand points, where Cholesky is fast, exact and deterministic;
     GPyTorch would otherwise switch to iterative solvers above 800 points.
     """
-    before = torch.get_num_threads()
-    torch.set_num_threads(torch_threads())
-    try:
-        with float64(), gpytorch.settings.fast_computations(False, False, False), \
-                gpytorch.settings.max_cholesky_size(10**7), warnings.catch_warnings():
-            # A multi-start restart that ends abnormally is retried by BoTorch itself; its
-            # warnings would only break a progress bar.
-            warnings.filterwarnings("ignore", category=OptimizationWarning)
-            warnings.filterwarnings("ignore", message="Optimization failed",
-                                    category=RuntimeWarning)
-            # constrained NEI before any feasible point: it is still the acquisition we want
-            warnings.filterwarnings("ignore", message="When all training points are infeasible")
-            yield
-    finally:
-        torch.set_num_threads(before)
+    with TORCH_STATE_LOCK:
+        before = torch.get_num_threads()
+        torch.set_num_threads(torch_threads())
+        try:
+            with float64(), gpytorch.settings.fast_computations(False, False, False), \
+                    gpytorch.settings.max_cholesky_size(10**7), warnings.catch_warnings():
+                # A multi-start restart that ends abnormally is retried by BoTorch itself; its
+                # warnings would only break a progress bar.
+                warnings.filterwarnings("ignore", category=OptimizationWarning)
+                warnings.filterwarnings("ignore", message="Optimization failed",
+                                        category=RuntimeWarning)
+                # constrained NEI before any feasible point: it is still the acquisition we want
+                warnings.filterwarnings("ignore",
+                                        message="When all training points are infeasible")
+                yield
+        finally:
+            torch.set_num_threads(before)
 
 
 @contextmanager
@@ -62,12 +64,13 @@ def float64() -> Iterator[None]:
     BoTorch and GPyTorch create tensors in the default dtype (raw samples, random initial
     factors); a caller at float32 would otherwise get other rounding, hence other requests.
     """
-    before = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(before)
+    with TORCH_STATE_LOCK:
+        before = torch.get_default_dtype()
+        torch.set_default_dtype(torch.float64)
+        try:
+            yield
+        finally:
+            torch.set_default_dtype(before)
 
 
 def get_params(model: torch.nn.Module) -> Params:

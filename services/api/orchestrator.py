@@ -49,9 +49,8 @@ from services.api.store import EvaluationOutcome, Store
 
 log = logging.getLogger("ctx.orchestrator")
 
-#: BoTorch fits draw from torch's global generator (seeded per step by ctxcore); steps of two
-#: studies in one process must not interleave or their draws would mix (DESIGN.md §6).
-_MODEL_LOCK = threading.Lock()
+# Model work of two studies in one process never interleaves: StudyDriver's ask, tell and
+# restore hold ctxcore.seeding.TORCH_STATE_LOCK (one GP thread per process, DESIGN.md §6).
 
 PolicyListener = Callable[[str, Policy], None]
 
@@ -92,8 +91,7 @@ def restore_driver(store: Store, study_id: str, spec: StudySpec) -> StudyDriver:
     obs, checkpoint = store.told_observations(study_id)
     if not obs:
         return StudyDriver(spec, study_id=study_id)
-    with _MODEL_LOCK:
-        return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
+    return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
 
 
 def is_transient(exc: BaseException) -> bool:
@@ -237,8 +235,7 @@ class StudyRunner(threading.Thread):
                 status = "running"  # paused and resumed during the last evaluation: go on
             if status != "running":
                 return  # paused or cancelled (or failed by another hand)
-            with _MODEL_LOCK:
-                req = driver.ask()
+            req = driver.ask()
             if req is None:
                 self.store.transition(self.study_id, ("running",), "completed")
                 return
@@ -281,8 +278,7 @@ class StudyRunner(threading.Thread):
         runs = [r for i in range(len(batches)) if i in results for r in results[i]]
         value = None if error is not None else aggregate(runs)
         metrics = summarize_runs(runs) if runs and error is None else None
-        with _MODEL_LOCK:
-            told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
+        told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
         best = spec.best([best, value], key=lambda v: v)
         solution = policy = None
         if told.solution is not None:
