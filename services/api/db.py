@@ -1,7 +1,14 @@
 """Engine, the one transaction idiom, and schema migrations (Alembic).
 
-``make_engine(url)`` serves SQLite and PostgreSQL alike; ``session_scope`` commits, rolls back
+``make_engine(url)`` serves SQLite and PostgreSQL alike; ``Database.session`` commits, rolls back
 on error and always closes; ``upgrade(url)`` brings a database to the head revision.
+
+SQLite: pysqlite opens a transaction only before a data-changing statement, so a read followed
+by a write is not atomic. The engine therefore takes over transaction control (SQLAlchemy's
+"serializable isolation / savepoints" recipe for pysqlite: ``isolation_level=None`` on connect,
+our own ``BEGIN`` on SQLAlchemy's ``begin`` event), and ``Database.session(write=True)`` begins
+with ``BEGIN IMMEDIATE``: the write lock is taken before the first read, so two writers run one
+after the other. Read-only sessions begin deferred (WAL readers never wait for a writer).
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ def make_engine(url: str) -> Engine:
     engine = create_engine(url, **kwargs)
     if url.startswith("sqlite"):
         event.listen(engine, "connect", _sqlite_pragmas)
+        event.listen(engine, "begin", _sqlite_begin)
     return engine
 
 
@@ -36,6 +44,16 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.execute("PRAGMA busy_timeout=30000")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.close()
+    dbapi_conn.isolation_level = None  # pysqlite issues no BEGIN of its own; _sqlite_begin does
+
+
+#: Execution option of a connection whose transactions begin ``IMMEDIATE`` (SQLite only).
+IMMEDIATE = "ctx_sqlite_immediate"
+
+
+def _sqlite_begin(conn: Any) -> None:
+    immediate = conn.get_execution_options().get(IMMEDIATE, False)
+    conn.connection.dbapi_connection.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
 class Database:
@@ -47,9 +65,15 @@ class Database:
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     @contextmanager
-    def session(self) -> Iterator[Session]:
-        """A transaction: commit on success, roll back on error, always close."""
+    def session(self, write: bool = False) -> Iterator[Session]:
+        """A transaction: commit on success, roll back on error, always close.
+
+        ``write=True``: the transaction reads then writes and must be atomic; on SQLite it
+        begins ``IMMEDIATE`` (see the module docstring); PostgreSQL needs nothing more (the
+        store locks the rows it reads before writing)."""
         session = self._sessions()
+        if write and self.engine.dialect.name == "sqlite":
+            session.connection(execution_options={IMMEDIATE: True})
         try:
             yield session
             session.commit()
