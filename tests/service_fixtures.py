@@ -15,6 +15,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -91,6 +92,18 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'ctx.db'}"
     return request.getfixturevalue("pg_url")
+
+
+@pytest.fixture(name="store")
+def store_fixture(db_url: str) -> Iterator[Any]:
+    """A ``services.api.store.Store`` on every backend, migrated to the head revision."""
+    from services.api.db import Database, upgrade
+    from services.api.store import Store
+
+    upgrade(db_url)
+    db = Database(db_url)
+    yield Store(db)
+    db.dispose()
 
 
 @pytest.fixture(scope="module")

@@ -468,9 +468,12 @@ def test_duplicate_delivery_changes_nothing(pg_url: str, broker: str,  # noqa: F
         # an orchestrator without the lease cannot tell (fencing)
         ev2, _ = store.open_evaluation(study.id, 1, 0, 1, "sobol", [0.5], [1.1], [7, 8],
                                        [[7], [8]])
-        assert store.acquire_lease(study.id, "owner-a", 30)
-        assert not store.finish_evaluation(study.id, ev2, outcome, owner="owner-b")
-        assert store.finish_evaluation(study.id, ev2, outcome, owner="owner-a")
+        epoch = store.acquire_lease(study.id, "owner-a", 30)
+        assert epoch is not None
+        assert not store.finish_evaluation(study.id, ev2, outcome, owner="owner-b", epoch=epoch)
+        assert not store.finish_evaluation(study.id, ev2, outcome, owner="owner-a",
+                                           epoch=epoch - 1)
+        assert store.finish_evaluation(study.id, ev2, outcome, owner="owner-a", epoch=epoch)
         assert store.get_study(study.id).evaluations_done == 2
     finally:
         executor.close()

@@ -9,36 +9,51 @@ import time
 
 import pytest
 import yaml
-from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url  # noqa: F401
-from sqlalchemy import create_engine, inspect
+from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url, store_fixture  # noqa: F401
+from sqlalchemy import create_engine, inspect, select
 
-from services.api.db import Database, downgrade, upgrade
+from services.api.db import downgrade, upgrade
+from services.api.models import StudyRow
 from services.api.store import Store
 
 TABLES = {"studies", "evaluations", "batches", "runs", "solutions", "policies"}
 
 
-@pytest.fixture
-def store(db_url: str):  # noqa: F811
-    upgrade(db_url)
-    db = Database(db_url)
-    yield Store(db)
-    db.dispose()
-
-
 def test_lease_is_exclusive_until_expiry(store: Store) -> None:
     sid = store.create_study("s", TINY_SPEC).id
-    assert store.acquire_lease(sid, "a", ttl=0.5)
+    assert store.acquire_lease(sid, "a", ttl=0.5) == 1
     assert store.get_study(sid).status == "running"
-    assert not store.acquire_lease(sid, "b", ttl=0.5)
-    assert store.acquire_lease(sid, "a", ttl=0.5)  # the holder keeps it
-    assert store.renew_leases([sid], "b", ttl=5) == set()
-    assert store.renew_leases([sid], "a", ttl=0.5) == {sid}
+    assert store.acquire_lease(sid, "b", ttl=0.5) is None
+    assert store.acquire_lease(sid, "a", ttl=0.5) == 2  # the holder keeps it, at a new epoch
+    assert store.renew_leases({sid: 2}, "b", ttl=5) == set()
+    assert store.renew_leases({sid: 1}, "a", ttl=5) == set()  # the older epoch is fenced out
+    assert store.renew_leases({sid: 2}, "a", ttl=0.5) == {sid}
     time.sleep(0.7)
-    assert store.acquire_lease(sid, "b", ttl=5)  # expired: taken over
-    assert not store.acquire_lease(sid, "a", ttl=5)
-    assert store.acquire_lease(sid, "c", ttl=5, dead_owner="b")  # a dead holder
-    assert not store.release_lease(sid, "b") and store.release_lease(sid, "c")
+    assert [free for row, free in store.active_leases("x") if row.id == sid] == [True]
+    assert store.acquire_lease(sid, "b", ttl=5) == 3  # expired: taken over
+    assert [free for row, free in store.active_leases("x") if row.id == sid] == [False]
+    assert store.acquire_lease(sid, "a", ttl=5) is None
+    assert store.acquire_lease(sid, "c", ttl=5, dead_owner="b") == 4  # a dead holder
+    assert not store.release_lease(sid, "b", 3) and not store.release_lease(sid, "c", 3)
+    assert store.release_lease(sid, "c", 4)
+
+
+def test_lease_expiry_uses_the_database_clock(store: Store, monkeypatch) -> None:
+    """A host whose clock runs an hour ahead (or behind) neither steals nor loses a lease: no
+    lease decision reads the host's clock."""
+    sid = store.create_study("s", TINY_SPEC).id
+    assert store.acquire_lease(sid, "a", ttl=30) == 1
+    real = time.time
+    for skew in (3600.0, -3600.0):
+        monkeypatch.setattr(time, "time", lambda skew=skew: real() + skew)
+        assert store.acquire_lease(sid, "b", ttl=30) is None
+        assert [free for row, free in store.active_leases("b") if row.id == sid] == [False]
+        assert store.renew_leases({sid: 1}, "a", ttl=30) == {sid}
+    monkeypatch.setattr(time, "time", real)
+    with store.db.session() as s:  # the expiry is on the database's clock, ~30 s from its now
+        expires, now = s.execute(select(StudyRow.lease_expires, store.db_now())
+                                 .where(StudyRow.id == sid)).one()
+    assert 25 < expires - now <= 30
 
 
 def test_transitions_are_compare_and_set(store: Store) -> None:

@@ -1,8 +1,9 @@
 """SQLAlchemy 2.0 typed ORM models of the store (one schema for SQLite and PostgreSQL).
 
-Every simulation run is kept (``runs``); an evaluation row carries the driver checkpoint taken
-right after it was told, so a restarted orchestrator restores its driver without refitting.
-The Alembic migrations in ``migrations/versions`` create exactly these tables.
+Every simulation run is kept (``runs``); a study's latest driver checkpoint (taken right after
+its last tell) is kept once, in ``checkpoints``, so a restarted orchestrator restores its driver
+without refitting and without reading one checkpoint per evaluation. The Alembic migrations in
+``migrations/versions`` create exactly these tables (``tests/test_migrations.py`` checks it).
 """
 
 from __future__ import annotations
@@ -56,7 +57,11 @@ class Base(DeclarativeBase):
 
 
 class StudyRow(Base):
-    """A study: its spec, lifecycle status, orchestrator lease and progress counters."""
+    """A study: its spec, lifecycle status, orchestrator lease and progress counters.
+
+    The lease is ``(lease_owner, lease_epoch)``: every successful acquisition increments
+    ``lease_epoch``, and every fenced write checks both, so a runner that lost the lease, even to
+    a runner of its own process (same owner), writes nothing."""
 
     __tablename__ = "studies"
 
@@ -66,8 +71,11 @@ class StudyRow(Base):
     status: Mapped[str] = mapped_column(String(16), index=True)
     error: Mapped[str | None] = mapped_column(Text)
     lease_owner: Mapped[str | None] = mapped_column(String(200))
-    #: Epoch seconds; another orchestrator may take the study only after this.
+    #: Seconds since 1970 on the DATABASE's clock (never a host's); another orchestrator may
+    #: take the study only after this.
     lease_expires: Mapped[float | None] = mapped_column(Float)
+    #: Incremented by every successful lease acquisition (the fencing token).
+    lease_epoch: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     evaluations_done: Mapped[int] = mapped_column(Integer, default=0)
     simulations_done: Mapped[int] = mapped_column(Integer, default=0)
     policy_version: Mapped[int] = mapped_column(Integer, default=0)
@@ -81,7 +89,7 @@ class StudyRow(Base):
 
 
 class EvaluationRow(Base):
-    """One evaluation ``J(z, θ)``; ``checkpoint`` is the driver state after it was told."""
+    """One evaluation ``J(z, θ)`` (the driver checkpoint is kept per study: ``CheckpointRow``)."""
 
     __tablename__ = "evaluations"
     __table_args__ = (UniqueConstraint("study_id", "outer", "inner", name="uq_evaluation_pos"),)
@@ -100,10 +108,21 @@ class EvaluationRow(Base):
     error: Mapped[str | None] = mapped_column(Text)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # {metric: {mean, min, max}}
     workers: Mapped[list[Any] | None] = mapped_column(JSON)
-    checkpoint: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     started_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     finished_at: Mapped[dt.datetime | None]
     seconds: Mapped[float | None] = mapped_column(Float)
+
+
+class CheckpointRow(Base):
+    """A study's latest driver checkpoint, written with the tell of ``evaluation_id``."""
+
+    __tablename__ = "checkpoints"
+
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"),
+                                          primary_key=True)
+    evaluation_id: Mapped[int] = mapped_column(Integer)
+    checkpoint: Mapped[dict[str, Any]]
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
 
 class BatchRow(Base):
@@ -130,7 +149,8 @@ class RunRow(Base):
     """One simulation run with every metric it returned."""
 
     __tablename__ = "runs"
-    __table_args__ = (Index("ix_runs_evaluation", "evaluation_id"),)
+    __table_args__ = (Index("ix_runs_evaluation", "evaluation_id"),
+                      UniqueConstraint("evaluation_id", "run_index", name="uq_run_index"))
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     evaluation_id: Mapped[int] = mapped_column(ForeignKey("evaluations.id", ondelete="CASCADE"))

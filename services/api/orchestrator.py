@@ -2,9 +2,9 @@
 
 One :class:`StudyRunner` thread per running study (DESIGN.md §5):
 
-1. takes the study's lease (owner id + expiry, a compare-and-set on the study row; renewed by the
-   supervisor while it runs; another process takes over only after expiry or when the owner is
-   a dead process of this host);
+1. takes the study's lease (owner id + epoch + expiry on the database's clock, a compare-and-set
+   on the study row; renewed by the supervisor while it runs; another process takes over only
+   after expiry, or when the owner is a dead process of this very process namespace);
 2. rebuilds the driver from SQL: the told evaluations plus the checkpoint stored with the last one
    (``StudyDriver.restore``), so nothing is refitted;
 3. for each request: opens the evaluation and its batch rows, submits the batches not yet stored
@@ -25,6 +25,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -59,20 +60,37 @@ class StudyFailed(Exception):
     """A study cannot go on (e.g. a batch failed on every attempt)."""
 
 
+def _pid_namespace() -> str | None:
+    """This process's pid namespace, unique across machines: ``<boot id>/<pid ns inode>``
+    (Linux; ``None`` elsewhere). Two containers with one hostname, or ``network_mode: host``,
+    have one boot id but two pid namespaces."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        return f"{boot}/{os.stat('/proc/self/ns/pid').st_ino}"
+    except OSError:
+        return None
+
+
 def make_owner_id() -> str:
-    """``host:pid:nonce``: unique per orchestrator, and tells whether a local owner is alive."""
-    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    """``host:pid:nonce[:pid namespace]``: unique per orchestrator; the namespace tells another
+    process whether it may check the pid (``owner_is_dead``)."""
+    ns = _pid_namespace()
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}" + \
+        (f":{ns}" if ns else "")
 
 
 def owner_is_dead(owner: str | None) -> bool:
-    """``True`` when ``owner`` is an orchestrator of this host whose process no longer exists."""
+    """``True`` only when ``owner`` is an orchestrator of this very pid namespace (same boot id
+    and namespace inode in its id) whose process no longer exists. Anything else (another host,
+    another container, an id without a namespace, a reused pid) counts as alive: its lease is
+    taken when it expires on the database's clock."""
     if not owner:
         return False
-    host, _, rest = owner.partition(":")
-    pid_text = rest.partition(":")[0]
-    if host != socket.gethostname() or not pid_text.isdigit():
+    parts = owner.split(":")
+    ns = _pid_namespace()
+    if len(parts) != 4 or ns is None or parts[3] != ns or not parts[1].isdigit():
         return False
-    pid = int(pid_text)
+    pid = int(parts[1])
     if pid == os.getpid():
         return False
     try:
@@ -105,6 +123,8 @@ class StudyRunner(threading.Thread):
         self.study_id = study_id
         self.stop_event = threading.Event()
         self.stop_reason: str | None = None
+        #: The lease epoch this runner acquired; every fenced write carries it.
+        self.epoch: int | None = None
         self._cancel_checked = 0.0
         self.batch_runner = BatchRunner(orchestrator.executor,
                                         attempts=orchestrator.batch_attempts,
@@ -143,7 +163,7 @@ class StudyRunner(threading.Thread):
                     log.exception("study %s failed", self.study_id)
                     self.store.transition(self.study_id, ACTIVE_STATUSES, "failed", error=msg)
             finally:
-                self.store.release_lease(self.study_id, owner)
+                self.store.release_lease(self.study_id, owner, self.epoch or 0)
         finally:
             self.orch._forget(self)
 
@@ -156,7 +176,9 @@ class StudyRunner(threading.Thread):
             if row is None or row.status not in ACTIVE_STATUSES:
                 return False
             dead = row.lease_owner if owner_is_dead(row.lease_owner) else None
-            if self.store.acquire_lease(self.study_id, self.orch.owner, ttl, dead_owner=dead):
+            self.epoch = self.store.acquire_lease(self.study_id, self.orch.owner, ttl,
+                                                  dead_owner=dead)
+            if self.epoch is not None:
                 return True
             if time.monotonic() > deadline:
                 return False
@@ -197,9 +219,12 @@ class StudyRunner(threading.Thread):
         """Run, store and tell one request: ``(told, best value so far)``; ``told`` is false
         when the runner was interrupted before the evaluation finished."""
         batches = split_batches(req.seeds, spec.objective.batch_size)
-        eval_id, rows = self.store.open_evaluation(
+        opened = self.store.open_evaluation(
             self.study_id, len(driver.history), req.outer, req.inner, req.kind, list(req.z),
-            list(req.theta), list(req.seeds), batches)
+            list(req.theta), list(req.seeds), batches, owner=self.orch.owner, epoch=self.epoch)
+        if opened is None:  # the lease was lost: stop driving
+            return False, best
+        eval_id, rows = opened
         results: dict[int, list[dict[str, float]]] = {
             i: list(r.results or []) for i, r in rows.items() if r.status == "done"}
         workers = {r.worker for r in rows.values() if r.status == "done" and r.worker}
@@ -232,7 +257,7 @@ class StudyRunner(threading.Thread):
             workers=sorted(workers), checkpoint=told.checkpoint,
             next_position=driver.position, best_value=best, solution=solution, policy=policy)
         if not self.store.finish_evaluation(self.study_id, eval_id, outcome,
-                                            owner=self.orch.owner):
+                                            owner=self.orch.owner, epoch=self.epoch):
             # the lease was lost (another orchestrator drives the study) or the evaluation was
             # cancelled: nothing was written; stop driving
             log.warning("study %s: evaluation %d not stored (lease lost or cancelled)",
@@ -258,7 +283,8 @@ class _StoreSink:
     def stored(self, key: int, outcome: BatchOutcome) -> None:
         r = self.runner
         r.store.store_batch_result(r.study_id, self.eval_id, key, outcome.runs, outcome.worker,
-                                   outcome.seconds, self.offsets[key])
+                                   outcome.seconds, self.offsets[key], owner=r.orch.owner,
+                                   epoch=r.epoch)
         r.orch._observe_batch(outcome.seconds)
         self.results[key] = list(outcome.runs)
         self.workers.add(outcome.worker)
@@ -343,13 +369,11 @@ class Orchestrator:
                 del self._runners[runner.study_id]
 
     def resume_all(self) -> list[str]:
-        """Drive every active study whose lease is free, expired, or held by a dead process."""
+        """Drive every active study whose lease is free, ours, expired (on the database's
+        clock: the store decides) or held by a dead process."""
         started = []
-        now = time.time()
-        for row in self.store.active_studies():
-            free = row.lease_owner is None or row.lease_owner == self.owner or \
-                (row.lease_expires or 0) < now or owner_is_dead(row.lease_owner)
-            if free and self.drive(row.id) is not None:
+        for row, free in self.store.active_leases(self.owner):
+            if (free or owner_is_dead(row.lease_owner)) and self.drive(row.id) is not None:
                 started.append(row.id)
         return started
 
@@ -366,7 +390,8 @@ class Orchestrator:
         while not self._closing.wait(period):
             try:
                 with self._lock:
-                    ids = [i for i, r in self._runners.items() if r.is_alive()]
+                    ids = {i: r.epoch for i, r in self._runners.items()
+                           if r.is_alive() and r.epoch is not None}
                 kept = self.store.renew_leases(ids, self.owner, self.lease_ttl)
                 for study_id in set(ids) - kept:
                     row = self.store.get_study(study_id)

@@ -3,8 +3,15 @@
 Guarantees (the same on SQLite and PostgreSQL):
 
 * every method is one transaction (``Database.session``) and is safe to call from any thread;
+  a method that reads then writes is atomic: on SQLite it begins ``BEGIN IMMEDIATE``
+  (``Database.session(write=True)``), on PostgreSQL it first locks the study row
+  (``SELECT … FOR UPDATE``), so two processes run such methods of one study one after the other;
 * state changes are compare-and-set ``UPDATE … WHERE state = …`` checked by row count, so two
   processes racing for one transition see exactly one winner;
+* leases use the database's clock (never a host's) and carry an epoch, incremented by every
+  acquisition; a fenced write (``owner`` and ``epoch`` given) is refused unless the study's lease
+  is still ``(owner, epoch)``;
+* a told (``done`` or ``failed``) evaluation is never deleted or replaced;
 * a batch result is stored at most once: a second result for a stored batch key
   ``(evaluation, batch index)`` is ignored (:meth:`Store.store_batch_result` returns ``False``);
 * returned rows are detached snapshots; changing them changes nothing in the database.
@@ -12,13 +19,24 @@ Guarantees (the same on SQLite and PostgreSQL):
 
 from __future__ import annotations
 
-import time
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import (
+    ColumnElement,
+    Float,
+    and_,
+    case,
+    cast,
+    func,
+    or_,
+    select,
+    type_coerce,
+    update,
+)
+from sqlalchemy.orm import Session
 
 from ctxcore.driver import Observation, Request
 from ctxcore.executors import value_variance
@@ -26,6 +44,7 @@ from services.api.db import Database
 from services.api.models import (
     ACTIVE_STATUSES,
     BatchRow,
+    CheckpointRow,
     EvaluationRow,
     PolicyRow,
     RunRow,
@@ -33,6 +52,10 @@ from services.api.models import (
     StudyRow,
     utcnow,
 )
+
+
+class EvaluationConflict(Exception):
+    """A request at a position whose evaluation is already told (it is never replaced)."""
 
 
 @dataclass(frozen=True)
@@ -107,45 +130,82 @@ class Store:
             return {status: int(n) for status, n in rows}
 
     # -- leases ----------------------------------------------------------------------------
-    def acquire_lease(self, study_id: str, owner: str, ttl: float,
-                      dead_owner: str | None = None) -> bool:
-        """Take (or keep) the orchestrator lease of an active study and mark it ``running``.
+    def db_now(self) -> ColumnElement[float]:
+        """Now on the database's clock, in seconds since 1970: the one clock of every lease
+        (hosts' clocks may be skewed; the database's is the same for all of them)."""
+        if self.db.engine.dialect.name == "postgresql":
+            return cast(func.extract("epoch", func.clock_timestamp()), Float)
+        return type_coerce((func.julianday("now") - 2440587.5) * 86400.0, Float)
 
-        Succeeds when the lease is free, already ours, expired, or held by ``dead_owner`` (an
-        owner known to be dead, e.g. a process of this host that no longer exists).
+    def acquire_lease(self, study_id: str, owner: str, ttl: float,
+                      dead_owner: str | None = None) -> int | None:
+        """Take the orchestrator lease of an active study and mark it ``running``; returns the
+        new lease epoch, ``None`` when the lease is held by another live owner.
+
+        Succeeds when the lease is free, ours, expired on the database's clock, or held by
+        ``dead_owner`` (an owner known to be dead). Every success increments the epoch, also a
+        re-acquisition by the same owner: the earlier holder's fenced writes are refused.
         """
-        now = time.time()
+        now = self.db_now()
         free = [StudyRow.lease_owner.is_(None), StudyRow.lease_owner == owner,
                 StudyRow.lease_expires < now]
         if dead_owner is not None:
             free.append(StudyRow.lease_owner == dead_owner)
-        with self.db.session() as s:
+        with self.db.session(write=True) as s:
             res = s.execute(
                 update(StudyRow)
                 .where(StudyRow.id == study_id, StudyRow.status.in_(ACTIVE_STATUSES), or_(*free))
-                .values(lease_owner=owner, lease_expires=now + ttl, status="running",
+                .values(lease_owner=owner, lease_expires=now + ttl,
+                        lease_epoch=StudyRow.lease_epoch + 1, status="running",
                         started_at=func.coalesce(StudyRow.started_at, utcnow()),
                         updated_at=utcnow()))
-            return res.rowcount == 1
+            if res.rowcount != 1:
+                return None
+            return int(s.scalar(select(StudyRow.lease_epoch).where(StudyRow.id == study_id)))
 
-    def renew_leases(self, study_ids: Iterable[str], owner: str, ttl: float) -> set[str]:
-        """Extend our leases; returns the ids still ours (a missing id was lost)."""
-        ids = list(study_ids)
-        if not ids:
+    def renew_leases(self, leases: Mapping[str, int], owner: str, ttl: float) -> set[str]:
+        """Extend our leases (``{study id: epoch}``) by ``ttl`` from the database's now;
+        returns the ids still ours at that epoch (a missing id was lost)."""
+        if not leases:
             return set()
-        with self.db.session() as s:
-            s.execute(update(StudyRow).where(StudyRow.id.in_(ids), StudyRow.lease_owner == owner)
-                      .values(lease_expires=time.time() + ttl))
-            kept = s.scalars(select(StudyRow.id).where(StudyRow.id.in_(ids),
-                                                       StudyRow.lease_owner == owner)).all()
+        held = or_(*(and_(StudyRow.id == i, StudyRow.lease_epoch == e)
+                     for i, e in leases.items()))
+        with self.db.session(write=True) as s:
+            s.execute(update(StudyRow).where(held, StudyRow.lease_owner == owner)
+                      .values(lease_expires=self.db_now() + ttl))
+            kept = s.scalars(select(StudyRow.id).where(held, StudyRow.lease_owner == owner)).all()
             return set(kept)
 
-    def release_lease(self, study_id: str, owner: str) -> bool:
-        with self.db.session() as s:
+    def release_lease(self, study_id: str, owner: str, epoch: int) -> bool:
+        with self.db.session(write=True) as s:
             res = s.execute(update(StudyRow).where(StudyRow.id == study_id,
-                                                   StudyRow.lease_owner == owner)
+                                                   StudyRow.lease_owner == owner,
+                                                   StudyRow.lease_epoch == epoch)
                             .values(lease_owner=None, lease_expires=None))
             return res.rowcount == 1
+
+    def active_leases(self, owner: str) -> list[tuple[StudyRow, bool]]:
+        """Every active study and whether ``owner`` may take it now: its lease is free, ours,
+        or expired on the database's clock (a holder known dead is the caller's call)."""
+        free = case((or_(StudyRow.lease_owner.is_(None), StudyRow.lease_owner == owner,
+                         StudyRow.lease_expires < self.db_now()), True), else_=False)
+        with self.db.session() as s:
+            rows = s.execute(select(StudyRow, free).where(StudyRow.status.in_(ACTIVE_STATUSES))
+                             .order_by(StudyRow.created_at)).all()
+            return [(row, bool(ok)) for row, ok in rows]
+
+    @staticmethod
+    def _lock_study(s: Session, study_id: str, owner: str | None, epoch: int | None) -> bool:
+        """Lock the study row for the rest of the transaction (PostgreSQL ``FOR UPDATE``; on
+        SQLite the ``IMMEDIATE`` transaction already excludes other writers) and, with
+        ``owner``, check the lease is ``(owner, epoch)``: ``False`` when it is not (or no such
+        study)."""
+        q = select(StudyRow.id).where(StudyRow.id == study_id)
+        if owner is not None:
+            if epoch is None:
+                raise ValueError("a fenced write needs the lease epoch with its owner")
+            q = q.where(StudyRow.lease_owner == owner, StudyRow.lease_epoch == epoch)
+        return s.scalar(q.with_for_update()) is not None
 
     # -- evaluations -----------------------------------------------------------------------
     def told_evaluations(self, study_id: str) -> list[EvaluationRow]:
@@ -156,31 +216,51 @@ class Store:
                                             EvaluationRow.status.in_(("done", "failed")))
                 .order_by(EvaluationRow.seq)).all())
 
+    def checkpoint(self, study_id: str) -> CheckpointRow | None:
+        """The study's latest driver checkpoint (written with its last tell)."""
+        with self.db.session() as s:
+            return s.get(CheckpointRow, study_id)
+
     def told_observations(
         self, study_id: str
     ) -> tuple[list[Observation], dict[str, Any] | None]:
         """The told evaluations as the driver's observations (value and its variance, from
-        the stored run summary) and the checkpoint stored with the last one: what
-        ``StudyDriver.restore`` takes."""
+        the stored run summary) and the study's latest checkpoint, consistent with them (the
+        observations end at the evaluation the checkpoint was written with): what
+        ``StudyDriver.restore`` takes. Reads one checkpoint, not one per evaluation."""
+        cp = self.checkpoint(study_id)  # first: evaluations told after it are cut off below
         told = self.told_evaluations(study_id)
+        if cp is not None:
+            ids = [e.id for e in told]
+            if cp.evaluation_id in ids:
+                told = told[:ids.index(cp.evaluation_id) + 1]
         obs = [Observation(Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
                                    e.kind), e.value, value_variance(e.metrics, len(e.seeds)),
                            e.metrics)
                for e in told]
-        return obs, (told[-1].checkpoint if told else None)
+        return obs, (cp.checkpoint if cp is not None and told else None)
 
     def open_evaluation(self, study_id: str, seq: int, outer: int, inner: int, kind: str,
                         z: list[float], theta: list[float], seeds: list[int],
-                        batches: list[list[int]]) -> tuple[int, dict[int, BatchRow]]:
-        """Get or create the running evaluation at ``(outer, inner)`` and its batch rows.
+                        batches: list[list[int]], owner: str | None = None,
+                        epoch: int | None = None) -> tuple[int, dict[int, BatchRow]] | None:
+        """Get or create the running evaluation at ``(outer, inner)`` and its batch rows;
+        ``None`` (nothing written) when fenced by ``(owner, epoch)`` and the lease is not that.
 
         A restarted orchestrator finds the evaluation it was running, with the batches already
-        stored; a stale row whose request differs (another spec) is replaced.
+        stored; a stale running (or cancelled) row whose request differs (another spec) is
+        replaced. A told row is never touched: :class:`EvaluationConflict`.
         """
-        with self.db.session() as s:
+        with self.db.session(write=True) as s:
+            if not self._lock_study(s, study_id, owner, epoch):
+                return None
             ev = s.scalar(select(EvaluationRow).where(EvaluationRow.study_id == study_id,
                                                       EvaluationRow.outer == outer,
                                                       EvaluationRow.inner == inner))
+            if ev is not None and ev.status in ("done", "failed"):
+                raise EvaluationConflict(
+                    f"study {study_id}: evaluation ({outer}, {inner}) is already told "
+                    f"({ev.status}); a told evaluation is never replaced")
             if ev is not None and (ev.status != "running" or ev.seeds != seeds
                                    or not _close(ev.z, z) or not _close(ev.theta, theta)):
                 s.delete(ev)
@@ -201,7 +281,7 @@ class Store:
     def mark_dispatched(self, evaluation_id: int, batch_index: int, counted: bool = True) -> int:
         """Record one more attempt of a batch (``counted=False``: a resubmission after the
         executor lost it, not an attempt); returns the attempt count."""
-        with self.db.session() as s:
+        with self.db.session(write=True) as s:
             s.execute(update(BatchRow)
                       .where(BatchRow.evaluation_id == evaluation_id,
                              BatchRow.batch_index == batch_index, BatchRow.status != "done")
@@ -214,10 +294,14 @@ class Store:
 
     def store_batch_result(self, study_id: str, evaluation_id: int, batch_index: int,
                            results: list[dict[str, float]], worker: str | None,
-                           seconds: float | None, run_offset: int) -> bool:
-        """Store a batch's runs once; ``False`` (and nothing written) if already stored."""
+                           seconds: float | None, run_offset: int, owner: str | None = None,
+                           epoch: int | None = None) -> bool:
+        """Store a batch's runs once; ``False`` (and nothing written) if already stored, or
+        when fenced by ``(owner, epoch)`` and the lease is not that."""
         now = utcnow()
-        with self.db.session() as s:
+        with self.db.session(write=True) as s:
+            if not self._lock_study(s, study_id, owner, epoch):
+                return False
             res = s.execute(update(BatchRow)
                             .where(BatchRow.evaluation_id == evaluation_id,
                                    BatchRow.batch_index == batch_index,
@@ -238,26 +322,24 @@ class Store:
             return True
 
     def batch_failed(self, evaluation_id: int, batch_index: int, error: str) -> None:
-        with self.db.session() as s:
+        with self.db.session(write=True) as s:
             s.execute(update(BatchRow)
                       .where(BatchRow.evaluation_id == evaluation_id,
                              BatchRow.batch_index == batch_index, BatchRow.status != "done")
                       .values(status="failed", error=error, finished_at=utcnow()))
 
     def finish_evaluation(self, study_id: str, evaluation_id: int,
-                          outcome: EvaluationOutcome, owner: str | None = None) -> bool:
-        """Tell an evaluation: its value and checkpoint, the study's progress, and a solution and
-        a policy version when an outer iteration ended. One transaction; compare-and-set on the
-        evaluation being ``running`` and, with ``owner``, on the study's lease being held by
-        ``owner`` (a fencing check: an orchestrator that lost its lease writes nothing)."""
+                          outcome: EvaluationOutcome, owner: str | None = None,
+                          epoch: int | None = None) -> bool:
+        """Tell an evaluation: its value, the study's progress and latest checkpoint, and a
+        solution and a policy version when an outer iteration ended. One transaction;
+        compare-and-set on the evaluation being ``running`` and, with ``owner``, on the study's
+        lease being ``(owner, epoch)`` (a fencing check: a runner that lost its lease, also to
+        a newer runner of its own process, writes nothing)."""
         now = utcnow()
-        with self.db.session() as s:
-            if owner is not None:
-                held = s.execute(update(StudyRow)
-                                 .where(StudyRow.id == study_id, StudyRow.lease_owner == owner)
-                                 .values(updated_at=now))
-                if held.rowcount != 1:
-                    return False
+        with self.db.session(write=True) as s:
+            if not self._lock_study(s, study_id, owner, epoch):
+                return False
             ev = s.get(EvaluationRow, evaluation_id)
             if ev is None:
                 return False
@@ -266,11 +348,17 @@ class Store:
                                    EvaluationRow.status == "running")
                             .values(value=outcome.value, status=outcome.status,
                                     error=outcome.error, metrics=outcome.metrics,
-                                    workers=outcome.workers, checkpoint=outcome.checkpoint,
-                                    finished_at=now,
+                                    workers=outcome.workers, finished_at=now,
                                     seconds=(now - ev.started_at).total_seconds()))
             if res.rowcount != 1:
                 return False
+            # the one checkpoint of the study (the row is locked above: no racing insert)
+            cp = s.execute(update(CheckpointRow).where(CheckpointRow.study_id == study_id)
+                           .values(evaluation_id=evaluation_id, checkpoint=outcome.checkpoint,
+                                   updated_at=now))
+            if cp.rowcount == 0:
+                s.add(CheckpointRow(study_id=study_id, evaluation_id=evaluation_id,
+                                    checkpoint=outcome.checkpoint, updated_at=now))
             study_values: dict[str, Any] = {
                 "evaluations_done": StudyRow.evaluations_done + 1,
                 "current_outer": outcome.next_position[0],
@@ -368,4 +456,4 @@ def _close(a: Sequence[float], b: Sequence[float], tol: float = 1e-9) -> bool:
                                                                                    strict=True))
 
 
-__all__ = ["EvaluationOutcome", "Store"]
+__all__ = ["EvaluationConflict", "EvaluationOutcome", "Store"]
