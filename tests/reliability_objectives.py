@@ -5,7 +5,9 @@ registered objective. Environment knobs (read at call time, inherited by worker 
 
 * ``CTX_TEST_SLEEP``: seconds each run sleeps (so a test can kill a process mid-batch);
 * ``CTX_TEST_MARKS``: a directory; each run writes ``<pid>-<seed>-<ns>`` there when it starts,
-  so a test knows which process runs a batch right now.
+  so a test knows which process runs a batch right now;
+* ``CTX_TEST_GATE`` (``gated``): a directory; the runs after the first ``CTX_TEST_GATE_FREE``
+  write ``blocked`` there and wait (up to 120 s) until the test writes ``open``.
 """
 
 from __future__ import annotations
@@ -33,6 +35,21 @@ def slow(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
     """``synthetic.quadratic1d`` after ``CTX_TEST_SLEEP`` seconds."""
     _mark(seed)
     time.sleep(float(os.environ.get("CTX_TEST_SLEEP") or 0))
+    return _BASE(z, theta, seed)
+
+
+def gated(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    """``synthetic.quadratic1d`` behind the ``CTX_TEST_GATE`` gate (see the module docstring):
+    a test can stop a process at a known point of a study, whatever the machine's speed."""
+    gate = os.environ.get("CTX_TEST_GATE")
+    if gate:
+        d = Path(gate)
+        (d / f"run-{os.getpid()}-{time.time_ns()}").touch()
+        if len(list(d.glob("run-*"))) > int(os.environ.get("CTX_TEST_GATE_FREE") or 0):
+            (d / "blocked").touch()
+            deadline = time.monotonic() + 120
+            while not (d / "open").exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
     return _BASE(z, theta, seed)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -107,41 +108,59 @@ def test_alembic_upgrade_and_downgrade_on_postgresql(pg_url: str) -> None:  # no
 @pytest.mark.timeout(240)
 def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     spec_path = tmp_path / "tiny.yaml"
-    spec_path.write_text(yaml.safe_dump({**TINY_SPEC, "outer": {"iterations": 3,
-                                                                 "initial": 1}}))
-    out = tmp_path / "out"
-    # interrupt with Ctrl-C once it has stored something, then resume with the same command
-    proc = subprocess.Popen([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # the first evaluation's 3 runs pass the gate, the next run waits at it: Ctrl-C always
+    # lands mid-study, whatever the machine's speed
+    spec = {**TINY_SPEC, "outer": {"iterations": 3, "initial": 1},
+            "objective": {**TINY_SPEC["objective"],
+                          "name": "tests.reliability_objectives:gated"}}
+    spec_path.write_text(yaml.safe_dump(spec))
+    out, gate = tmp_path / "out", tmp_path / "gate"
+    gate.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CTX_TEST_GATE": str(gate),
+           "CTX_TEST_GATE_FREE": "3"}
+    cmd = [CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
     try:
         db = out / "ctx.db"
         deadline = time.monotonic() + 120
-        while not _evaluations_done(db) and proc.poll() is None:
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
+        while not ((gate / "blocked").exists() and _evaluations_done(db)):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)  # the interrupt is handled (study paused) before the run is let go
+        (gate / "open").touch()  # the pool's shutdown waits for the blocked run
         output = proc.communicate(timeout=60)[0].decode()
     finally:
         if proc.poll() is None:
             proc.kill()
-    if proc.returncode == 130:
-        assert "resume" in output and "Traceback" not in output
-    else:  # it finished before the signal landed
-        assert proc.returncode == 0, output
-    done = subprocess.run([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 130, output
+    assert "resume" in output and "Traceback" not in output
+    import sqlite3
+
+    with sqlite3.connect(db) as conn:
+        status, done_before = conn.execute("select status, evaluations_done from studies"
+                                           ).fetchone()
+    assert (status, done_before) == ("paused", 1)  # exactly the runs the gate let through
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
+    said = " ".join((done.stdout + done.stderr).split())
+    assert "resuming study" in said and f"({done_before} evaluations stored)" in said
     for name in ("policy.json", "policy.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["policy_version"] == 3
     assert summary["progress"]["evaluations"] == 2 + 3 * 2
-    import sqlite3
-
-    with sqlite3.connect(out / "ctx.db") as conn:  # the best of every evaluation, by SQL
-        best = conn.execute("select min(value) from evaluations where status='done'").fetchone()[0]
-    assert TINY_SPEC.get("sense", "minimize") == "minimize"
-    assert summary["best"]["value"] == pytest.approx(best, abs=0)
+    # the best of every evaluation, by SQL, under the sense the study was run with
+    order = {"minimize": "asc", "maximize": "desc"}[summary["spec"]["sense"]]
+    with sqlite3.connect(db) as conn:
+        best = conn.execute("select outer, inner, value from evaluations where status='done' "
+                            f"order by value {order} limit 1").fetchone()
+        values = [v for (v,) in conn.execute("select value from evaluations "
+                                             "where status='done'")]
+    assert len(set(values)) > 1  # a choice was made
+    assert (summary["best"]["outer"], summary["best"]["inner"]) == best[:2]
+    assert summary["best"]["value"] == pytest.approx(best[2], abs=0)
     assert (out / "policy.png").read_bytes().startswith(b"\x89PNG")
 
 
