@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import time
 
@@ -189,3 +190,24 @@ def test_ctx_run_user_errors_exit_2(tmp_path) -> None:
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and "inner.iterations" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_owner_is_dead_only_within_this_pid_namespace() -> None:
+    """The pid of an owner id is trusted only when the id names this process's boot and pid
+    namespace: another container with the same hostname (or ``network_mode: host``) is never
+    judged dead by a pid lookup; its lease is taken when it expires."""
+    import os
+
+    from services.api.orchestrator import make_owner_id, owner_is_dead
+
+    me = make_owner_id()
+    host, pid, nonce, ns = me.split(":")
+    assert (host, pid) == (socket.gethostname(), str(os.getpid())) and nonce and ns
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # reaped: its pid no longer exists
+    assert owner_is_dead(f"{host}:{gone.pid}:abcd1234:{ns}")
+    assert not owner_is_dead(me)  # ourselves
+    assert not owner_is_dead(f"{host}:{os.getppid()}:abcd1234:{ns}")  # alive
+    assert not owner_is_dead(f"{host}:{gone.pid}:abcd1234:{ns}x")  # another pid namespace
+    assert not owner_is_dead(f"{host}:{gone.pid}:abcd1234")  # no namespace: expiry only
+    assert not owner_is_dead(None) and not owner_is_dead("garbage")
