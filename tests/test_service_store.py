@@ -3,42 +3,59 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
+import socket
 import subprocess
 import time
 
 import pytest
 import yaml
-from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url  # noqa: F401
-from sqlalchemy import create_engine, inspect
+from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url, store_fixture  # noqa: F401
+from sqlalchemy import create_engine, inspect, select
 
-from services.api.db import Database, downgrade, upgrade
+from services.api.db import downgrade, upgrade
+from services.api.models import StudyRow
 from services.api.store import Store
 
 TABLES = {"studies", "evaluations", "batches", "runs", "solutions", "policies"}
 
 
-@pytest.fixture
-def store(db_url: str):  # noqa: F811
-    upgrade(db_url)
-    db = Database(db_url)
-    yield Store(db)
-    db.dispose()
-
-
 def test_lease_is_exclusive_until_expiry(store: Store) -> None:
     sid = store.create_study("s", TINY_SPEC).id
-    assert store.acquire_lease(sid, "a", ttl=0.5)
+    assert store.acquire_lease(sid, "a", ttl=0.5) == 1
     assert store.get_study(sid).status == "running"
-    assert not store.acquire_lease(sid, "b", ttl=0.5)
-    assert store.acquire_lease(sid, "a", ttl=0.5)  # the holder keeps it
-    assert store.renew_leases([sid], "b", ttl=5) == set()
-    assert store.renew_leases([sid], "a", ttl=0.5) == {sid}
+    assert store.acquire_lease(sid, "b", ttl=0.5) is None
+    assert store.acquire_lease(sid, "a", ttl=0.5) == 2  # the holder keeps it, at a new epoch
+    assert store.renew_leases({sid: 2}, "b", ttl=5) == set()
+    assert store.renew_leases({sid: 1}, "a", ttl=5) == set()  # the older epoch is fenced out
+    assert store.renew_leases({sid: 2}, "a", ttl=0.5) == {sid}
     time.sleep(0.7)
-    assert store.acquire_lease(sid, "b", ttl=5)  # expired: taken over
-    assert not store.acquire_lease(sid, "a", ttl=5)
-    assert store.acquire_lease(sid, "c", ttl=5, dead_owner="b")  # a dead holder
-    assert not store.release_lease(sid, "b") and store.release_lease(sid, "c")
+    assert [free for row, free in store.active_leases("x") if row.id == sid] == [True]
+    assert store.acquire_lease(sid, "b", ttl=5) == 3  # expired: taken over
+    assert [free for row, free in store.active_leases("x") if row.id == sid] == [False]
+    assert store.acquire_lease(sid, "a", ttl=5) is None
+    assert store.acquire_lease(sid, "c", ttl=5, dead_owner="b") == 4  # a dead holder
+    assert not store.release_lease(sid, "b", 3) and not store.release_lease(sid, "c", 3)
+    assert store.release_lease(sid, "c", 4)
+
+
+def test_lease_expiry_uses_the_database_clock(store: Store, monkeypatch) -> None:
+    """A host whose clock runs an hour ahead (or behind) neither steals nor loses a lease: no
+    lease decision reads the host's clock."""
+    sid = store.create_study("s", TINY_SPEC).id
+    assert store.acquire_lease(sid, "a", ttl=30) == 1
+    real = time.time
+    for skew in (3600.0, -3600.0):
+        monkeypatch.setattr(time, "time", lambda skew=skew: real() + skew)
+        assert store.acquire_lease(sid, "b", ttl=30) is None
+        assert [free for row, free in store.active_leases("b") if row.id == sid] == [False]
+        assert store.renew_leases({sid: 1}, "a", ttl=30) == {sid}
+    monkeypatch.setattr(time, "time", real)
+    with store.db.session() as s:  # the expiry is on the database's clock, ~30 s from its now
+        expires, now = s.execute(select(StudyRow.lease_expires, store.db_now())
+                                 .where(StudyRow.id == sid)).one()
+    assert 25 < expires - now <= 30
 
 
 def test_transitions_are_compare_and_set(store: Store) -> None:
@@ -92,41 +109,59 @@ def test_alembic_upgrade_and_downgrade_on_postgresql(pg_url: str) -> None:  # no
 @pytest.mark.timeout(240)
 def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     spec_path = tmp_path / "tiny.yaml"
-    spec_path.write_text(yaml.safe_dump({**TINY_SPEC, "outer": {"iterations": 3,
-                                                                 "initial": 1}}))
-    out = tmp_path / "out"
-    # interrupt with Ctrl-C once it has stored something, then resume with the same command
-    proc = subprocess.Popen([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # the first evaluation's 3 runs pass the gate, the next run waits at it: Ctrl-C always
+    # lands mid-study, whatever the machine's speed
+    spec = {**TINY_SPEC, "outer": {"iterations": 3, "initial": 1},
+            "objective": {**TINY_SPEC["objective"],
+                          "name": "tests.reliability_objectives:gated"}}
+    spec_path.write_text(yaml.safe_dump(spec))
+    out, gate = tmp_path / "out", tmp_path / "gate"
+    gate.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CTX_TEST_GATE": str(gate),
+           "CTX_TEST_GATE_FREE": "3"}
+    cmd = [CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
     try:
         db = out / "ctx.db"
         deadline = time.monotonic() + 120
-        while not _evaluations_done(db) and proc.poll() is None:
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
+        while not ((gate / "blocked").exists() and _evaluations_done(db)):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
+        time.sleep(1.0)  # the interrupt is handled (study paused) before the run is let go
+        (gate / "open").touch()  # the pool's shutdown waits for the blocked run
         output = proc.communicate(timeout=60)[0].decode()
     finally:
         if proc.poll() is None:
             proc.kill()
-    if proc.returncode == 130:
-        assert "resume" in output and "Traceback" not in output
-    else:  # it finished before the signal landed
-        assert proc.returncode == 0, output
-    done = subprocess.run([CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 130, output
+    assert "resume" in output and "Traceback" not in output
+    import sqlite3
+
+    with sqlite3.connect(db) as conn:
+        status, done_before = conn.execute("select status, evaluations_done from studies"
+                                           ).fetchone()
+    assert (status, done_before) == ("paused", 1)  # exactly the runs the gate let through
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
+    said = " ".join((done.stdout + done.stderr).split())
+    assert "resuming study" in said and f"({done_before} evaluations stored)" in said
     for name in ("policy.json", "policy.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["policy_version"] == 3
     assert summary["progress"]["evaluations"] == 2 + 3 * 2
-    import sqlite3
-
-    with sqlite3.connect(out / "ctx.db") as conn:  # the best of every evaluation, by SQL
-        best = conn.execute("select min(value) from evaluations where status='done'").fetchone()[0]
-    assert TINY_SPEC.get("sense", "minimize") == "minimize"
-    assert summary["best"]["value"] == pytest.approx(best, abs=0)
+    # the best of every evaluation, by SQL, under the sense the study was run with
+    order = {"minimize": "asc", "maximize": "desc"}[summary["spec"]["sense"]]
+    with sqlite3.connect(db) as conn:
+        best = conn.execute("select outer, inner, value from evaluations where status='done' "
+                            f"order by value {order} limit 1").fetchone()
+        values = [v for (v,) in conn.execute("select value from evaluations "
+                                             "where status='done'")]
+    assert len(set(values)) > 1  # a choice was made
+    assert (summary["best"]["outer"], summary["best"]["inner"]) == best[:2]
+    assert summary["best"]["value"] == pytest.approx(best[2], abs=0)
     assert (out / "policy.png").read_bytes().startswith(b"\x89PNG")
 
 
@@ -155,3 +190,24 @@ def test_ctx_run_user_errors_exit_2(tmp_path) -> None:
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and "inner.iterations" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_owner_is_dead_only_within_this_pid_namespace() -> None:
+    """The pid of an owner id is trusted only when the id names this process's boot and pid
+    namespace: another container with the same hostname (or ``network_mode: host``) is never
+    judged dead by a pid lookup; its lease is taken when it expires."""
+    import os
+
+    from services.api.orchestrator import make_owner_id, owner_is_dead
+
+    me = make_owner_id()
+    host, pid, nonce, ns = me.split(":")
+    assert (host, pid) == (socket.gethostname(), str(os.getpid())) and nonce and ns
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # reaped: its pid no longer exists
+    assert owner_is_dead(f"{host}:{gone.pid}:abcd1234:{ns}")
+    assert not owner_is_dead(me)  # ourselves
+    assert not owner_is_dead(f"{host}:{os.getppid()}:abcd1234:{ns}")  # alive
+    assert not owner_is_dead(f"{host}:{gone.pid}:abcd1234:{ns}x")  # another pid namespace
+    assert not owner_is_dead(f"{host}:{gone.pid}:abcd1234")  # no namespace: expiry only
+    assert not owner_is_dead(None) and not owner_is_dead("garbage")
