@@ -131,7 +131,10 @@ def summarize_runs(runs: Sequence[RunResult]) -> dict[str, dict[str, float]]:
     order; ``sd`` (sample standard deviation) when at least two runs carry the metric."""
     out = {}
     for key in sorted({k for r in runs for k in r}):
-        vals = np.array([r[key] for r in runs if key in r], float)
+        # a metric normalize_result dropped (None) or its DROPPED_KEY record: not a number
+        vals = np.array([r[key] for r in runs if isinstance(r.get(key), int | float)], float)
+        if not len(vals):
+            continue
         stats = {"mean": float(vals.mean()), "min": float(vals.min()), "max": float(vals.max())}
         if len(vals) >= 2:
             stats["sd"] = float(vals.std(ddof=1))

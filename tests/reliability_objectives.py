@@ -66,3 +66,11 @@ def constrained(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]
     constrained optimum is ``min(θ, 0.3)`` (policy-quality tests of objective.constraints)."""
     rng = np.random.default_rng(seed)
     return {"value": float((z[0] - theta[0]) ** 2 + 0.01 * rng.normal()), "g": float(z[0])}
+
+
+def nan_metric(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    """``synthetic.quadratic1d``'s value with extra metrics: ``extra`` NaN for ``z >
+    FAIL_ABOVE`` (else ``z``), ``blowup`` always +inf, ``fine`` always ``2z``."""
+    value = _BASE(z, theta, seed)["value"]
+    return {"value": value, "extra": float("nan") if z[0] > FAIL_ABOVE else float(z[0]),
+            "blowup": float("inf"), "fine": 2.0 * float(z[0])}

@@ -212,22 +212,46 @@ def get(name: str, **params: Any) -> ObjectiveHandle:
     return ObjectiveHandle(name, clean)
 
 
-def normalize_result(out: float | Mapping[str, float]) -> dict[str, float]:
+#: The key of a run result that names each metric dropped by :func:`normalize_result` and why
+#: (``{"extra": "non-finite value nan"}``); reserved, an objective may not return it.
+DROPPED_KEY = "dropped_metrics"
+
+
+def normalize_result(out: float | Mapping[str, float]) -> dict[str, Any]:
     """Turn an objective's return into ``{"value": float, **metrics}``; reject non-finite values.
 
     Raises :class:`ObjectiveValueError` when ``value`` is missing, not a number, NaN or infinite.
+    A NaN or infinite *extra* metric does not fail the run: it becomes ``None`` and
+    ``result["dropped_metrics"]`` names it with the reason (JSON has no NaN; PostgreSQL refuses
+    it and SQLite would store text no reader parses). ``summarize_runs`` skips such values.
     """
+    dropped: dict[str, str] = {}
     if isinstance(out, Mapping):
         if "value" not in out:
             raise ObjectiveValueError(
                 f"objective returned a mapping without 'value' (keys: {sorted(out)})")
-        result = {}
+        previous = out.get(DROPPED_KEY, {})  # normalizing a normalized result changes nothing
+        if not isinstance(previous, Mapping) or not all(
+                out.get(k, 0) is None and isinstance(r, str) for k, r in previous.items()):
+            raise ObjectiveValueError(f"objective returned the reserved key {DROPPED_KEY!r}")
+        dropped.update(previous)
+        result: dict[str, Any] = {}
         for key, val in out.items():
+            if key == DROPPED_KEY:
+                continue
+            if key in previous:
+                result[str(key)] = None
+                continue
             try:
-                result[str(key)] = float(val)
+                num = float(val)
             except (TypeError, ValueError):
                 raise ObjectiveValueError(
                     f"objective returned a non-numeric metric {key!r}={val!r}") from None
+            if key != "value" and not math.isfinite(num):
+                result[str(key)] = None
+                dropped[str(key)] = f"non-finite value {num}"
+            else:
+                result[str(key)] = num
     else:
         try:
             result = {"value": float(out)}
@@ -235,4 +259,6 @@ def normalize_result(out: float | Mapping[str, float]) -> dict[str, float]:
             raise ObjectiveValueError(f"objective returned {out!r}, not a number") from None
     if not math.isfinite(result["value"]):
         raise ObjectiveValueError(f"objective returned a non-finite value {result['value']}")
+    if dropped:
+        result[DROPPED_KEY] = dropped
     return result

@@ -40,3 +40,19 @@ class FieldInvalid(Invalid):
         self.field = field
         self.message = message
 
+
+
+def failure_message(exc: BaseException) -> str:
+    """A study's ``error`` text for an unexpected exception: ``Type: message``, but for a
+    database error only the driver's first line (SQLAlchemy's text carries the SQL statement
+    and its parameters, which are no user's business), e.g. ``database error (DataError):
+    invalid input syntax for type json``."""
+    from sqlalchemy.exc import SQLAlchemyError, StatementError
+
+    if isinstance(exc, SQLAlchemyError):
+        orig = exc.orig if isinstance(exc, StatementError) and exc.orig is not None else exc
+        first = (str(orig).strip().splitlines() or [""])[0]
+        if orig is exc:  # no driver error: SQLAlchemy's own message, statement-free
+            first = first.split("[SQL:")[0].strip()
+        return f"database error ({type(exc).__name__}): {first}"
+    return f"{type(exc).__name__}: {exc}"

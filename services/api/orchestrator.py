@@ -43,6 +43,7 @@ from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.policy import Policy
 from ctxcore.runner import BatchRunner, Job, RunFailed
 from ctxcore.spec import StudySpec
+from services.api.errors import failure_message
 from services.api.models import ACTIVE_STATUSES
 from services.api.store import EvaluationOutcome, Store
 
@@ -136,7 +137,7 @@ class StudyRunner(threading.Thread):
                 self._drive()
             except Exception as exc:  # noqa: BLE001 - any failure ends the study, with its reason
                 msg = str(exc) if isinstance(exc, CtxError | StudyFailed) else \
-                    f"{type(exc).__name__}: {exc}"
+                    failure_message(exc)
                 if self.stop_event.is_set():  # e.g. the executor closed under a shutdown
                     log.warning("study %s stopped (%s): %s", self.study_id, self.stop_reason, msg)
                 else:
