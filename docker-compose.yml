@@ -44,6 +44,7 @@ services:
       <<: *ctx-env
       CTX_API_TOKEN: ${CTX_API_TOKEN:-}
       CTX_POLICY_TOKEN: ${CTX_POLICY_TOKEN:-}
+      CTX_OBJECTIVE_MODULES: ${CTX_OBJECTIVE_MODULES:-}
     command: ["ctx", "serve", "--host", "0.0.0.0", "--port", "8000"]
     ports: ["127.0.0.1:8000:8000"]
     depends_on:
@@ -61,6 +62,7 @@ services:
     environment:
       CTX_BROKER_URL: redis://redis:6379/0
       CTX_RESULT_BACKEND: redis://redis:6379/1
+      CTX_OBJECTIVE_MODULES: ${CTX_OBJECTIVE_MODULES:-}   # re-checked before any import
     # stateless: broker only, no database; scale with --scale worker=N
     command: ["sh", "-c", "exec ctx worker -c $${CTX_WORKER_CONCURRENCY:-2} -n worker-$$(hostname)@%h"]
     depends_on:

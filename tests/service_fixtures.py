@@ -120,14 +120,19 @@ def celery_worker(redis_broker: str, tmp_path_factory: pytest.TempPathFactory
     proc = start_process([CTX, "worker", "-c", "2", "-n", f"test-{uuid.uuid4().hex[:6]}@%h"],
                          {"CTX_BROKER_URL": redis_broker}, log)
     try:
-        deadline = time.monotonic() + 60
-        while b"ready." not in log.read_bytes():
-            if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"worker did not start:\n{log.read_text()[-3000:]}")
-            time.sleep(0.3)
+        wait_worker_ready(proc, log, 60)
         yield proc
     finally:
         stop(proc)
+
+
+def wait_worker_ready(proc: subprocess.Popen[bytes], log: Path, timeout: float = 90) -> None:
+    """Wait for a ``ctx worker``'s "ready." line; fail with its log when it exits or times out."""
+    deadline = time.monotonic() + timeout
+    while b"ready." not in log.read_bytes():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            pytest.fail(f"worker did not start:\n{log.read_text()[-3000:]}")
+        time.sleep(0.3)
 
 
 @pytest.fixture

@@ -116,7 +116,8 @@ def start_worker(broker: str, log: Path, extra: dict[str, str] | None = None
                  ) -> subprocess.Popen[bytes]:
     """``ctx worker -c 1`` (prefork: one child runs the tasks), ready to take tasks."""
     proc = start_process([CTX, "worker", "-c", "1", "-n", f"rel-{uuid.uuid4().hex[:6]}@%h"],
-                         {**ENV, "CTX_BROKER_URL": broker, **(extra or {})}, log)
+                         {**ENV, "CTX_BROKER_URL": broker, "CTX_OBJECTIVE_MODULES": MODULE,
+                          **(extra or {})}, log)
     deadline = time.monotonic() + 90
     while b"ready." not in log.read_bytes():
         if proc.poll() is not None or time.monotonic() > deadline:

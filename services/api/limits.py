@@ -88,17 +88,22 @@ def module_allowed(module: str, prefixes: Sequence[str]) -> bool:
     return any(module == p or module.startswith(p.rstrip(".") + ".") for p in prefixes)
 
 
-def check_objective_allowed(name: str, prefixes: Sequence[str]) -> None:
-    """Raise :class:`FieldInvalid` on ``objective.name`` for an import path outside the
-    allowlist (see the module docstring)."""
-    if ":" not in name:
-        return
-    module = name.partition(":")[0]
-    if module_allowed(module, prefixes):
-        return
+def objective_refusal(name: str, prefixes: Sequence[str], where: str = "server") -> str | None:
+    """Why an import-path objective ``name`` may not run on this ``where`` (server, worker), or
+    ``None``: a registered name, or a module under ``prefixes``."""
+    if ":" not in name or module_allowed(name.partition(":")[0], prefixes):
+        return None
     if prefixes:
         allowed = f"only modules under {', '.join(prefixes)} are allowed (CTX_OBJECTIVE_MODULES)"
     else:
-        allowed = ("import-path objectives are disabled on this server (set "
+        allowed = (f"import-path objectives are disabled on this {where} (set "
                    "CTX_OBJECTIVE_MODULES to allow module prefixes)")
-    raise FieldInvalid("objective.name", f"objective {name!r} is not allowed: {allowed}")
+    return f"objective {name!r} is not allowed: {allowed}"
+
+
+def check_objective_allowed(name: str, prefixes: Sequence[str]) -> None:
+    """Raise :class:`FieldInvalid` on ``objective.name`` for an import path outside the
+    allowlist (see the module docstring)."""
+    reason = objective_refusal(name, prefixes)
+    if reason is not None:
+        raise FieldInvalid("objective.name", reason)

@@ -11,6 +11,8 @@ from ctxcore import shared
 from ctxcore.errors import ObjectiveError
 from ctxcore.executors import Batch, Run, run_batch
 from ctxcore.objectives.registry import ObjectiveHandle
+from services.api.limits import objective_refusal
+from services.api.settings import Settings
 from services.worker.celery_app import app
 
 #: Must match ``services.api.executors.SHARED_PREFIX`` (the client writes, the worker reads).
@@ -24,6 +26,10 @@ def _load_shared(key: str) -> str | bytes | None:
 
 shared.add_loader(_load_shared)
 
+#: ``CTX_OBJECTIVE_MODULES`` of this worker: the module prefixes whose import-path objectives
+#: it runs (the API checks the same list; a worker does not trust whoever wrote to the broker).
+ALLOWED_MODULES = Settings().objective_module_prefixes
+
 
 @app.task(name="ctx.run_batch", bind=True)
 def run_batch_task(self: Task, objective: str, params: dict[str, Any],
@@ -33,10 +39,15 @@ def run_batch_task(self: Task, objective: str, params: dict[str, Any],
 
     Returns ``{"runs": [{"value": ..., ...}, ...] (batch order), "worker", "seconds"}``, or
     ``{"error": message, "worker", "seconds"}`` when the objective failed (a user error; the
-    client's runner decides about retrying). Idempotent: results are keyed by the caller.
+    client's runner decides about retrying); an import-path objective outside this worker's
+    ``CTX_OBJECTIVE_MODULES`` is such an error, before anything is imported. Idempotent:
+    results are keyed by the caller.
     """
     t0 = time.perf_counter()
     worker = f"{self.request.hostname or 'celery'}"
+    reason = objective_refusal(objective, ALLOWED_MODULES, where="worker")
+    if reason is not None:  # nothing imported
+        return {"error": reason, "worker": worker, "seconds": time.perf_counter() - t0}
     batch = Batch(ObjectiveHandle(objective, params),
                   tuple(Run(tuple(z), tuple(t), int(s)) for z, t, s in runs))
     try:
