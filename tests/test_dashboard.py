@@ -27,7 +27,7 @@ import uvicorn
 from service_fixtures import ROOT, fail_or_skip, free_port
 
 from ctxcore.policy import Policy
-from services.api.dashboard import STATIC_DIR
+from services.api.dashboard import STATIC_DIR, STATIC_FILES
 from services.api.main import create_app
 from services.api.settings import Settings
 
@@ -235,6 +235,33 @@ def test_files_are_served_by_the_app_without_any_external_url(server: Server) ->
         assert not re.search(r"https?://", text), f"{name} refers to an external URL"
     assert server.http.get("/ui/static/nope.js").status_code == 404
     assert server.http.get("/ui/static/..%2Fdashboard.py").status_code == 404
+
+
+def test_static_files_are_gzipped_when_accepted(server: Server) -> None:
+    """``Accept-Encoding: gzip``: a gzip body a fraction of the file's size that decompresses
+    to the file; without it, the file itself."""
+    import gzip
+
+    from services.api.dashboard import plotly_js, static_file
+
+    files = {"/ui/vendor/plotly.min.js": plotly_js(), "/": static_file("index.html"),
+             "/ui/static/" + sorted(STATIC_FILES)[0]: static_file(sorted(STATIC_FILES)[0])}
+    for path, file in files.items():
+        raw = file.read_bytes()
+        with server.http.stream("GET", path, headers={"Accept-Encoding": "gzip"}) as r:
+            body = b"".join(r.iter_raw())  # as sent, not decoded
+        assert r.status_code == 200, path
+        assert r.headers["content-encoding"] == "gzip" and "Accept-Encoding" in r.headers["vary"]
+        assert int(r.headers["content-length"]) == len(body)
+        assert gzip.decompress(body) == raw, path
+        if path.endswith("plotly.min.js"):
+            assert len(raw) > 4_000_000 and len(body) < 0.4 * len(raw), (len(raw), len(body))
+            assert r.headers["cache-control"] == "public, max-age=3600"
+            assert "javascript" in r.headers["content-type"]
+        for refused in ("identity", "gzip;q=0"):
+            with server.http.stream("GET", path, headers={"Accept-Encoding": refused}) as plain:
+                sent = b"".join(plain.iter_raw())
+            assert "content-encoding" not in plain.headers and sent == raw, (path, refused)
 
 
 def test_policy_grid_is_the_numpy_policy_on_a_grid(server: Server) -> None:

@@ -7,8 +7,9 @@ the ``plotly`` Python package, served by the app itself: no CDN, no build step.
 
 from __future__ import annotations
 
+import gzip
 import importlib.util
-from functools import cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 from pydantic import BaseModel
@@ -67,6 +68,32 @@ def static_file(name: str) -> Path:
     if name not in STATIC_FILES:
         raise NotFound(f"no dashboard file {name!r}")
     return STATIC_DIR / name
+
+
+def gzipped(path: Path) -> bytes:
+    """``path`` gzip-compressed, once per version of the file (kept in memory: the dashboard's
+    files are a handful, plotly.min.js 4.8 MB → about 1.4 MB)."""
+    st = path.stat()
+    return _gzipped(path, st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=16)
+def _gzipped(path: Path, _mtime_ns: int, _size: int) -> bytes:
+    return gzip.compress(path.read_bytes(), compresslevel=6, mtime=0)
+
+
+def accepts_gzip(accept_encoding: str | None) -> bool:
+    """Whether an ``Accept-Encoding`` header allows gzip (``gzip`` or ``*``, not at ``q=0``)."""
+    for part in (accept_encoding or "").split(","):
+        coding, _, params = part.strip().partition(";")
+        if coding.strip().lower() in ("gzip", "*"):
+            q = params.strip().removeprefix("q=").strip() if params.strip().startswith("q=") \
+                else "1"
+            try:
+                return float(q) > 0
+            except ValueError:
+                return False
+    return False
 
 
 @cache
