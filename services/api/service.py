@@ -7,8 +7,10 @@ predictions from the cache.
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent import futures
 
 from ctxcore.errors import SpecError
 from ctxcore.plots import policy_png
@@ -16,7 +18,7 @@ from ctxcore.policy import Policy
 from ctxcore.rest import named, policy_answers
 from ctxcore.spec import StudySpec
 from services.api import schemas
-from services.api.errors import Conflict, Invalid, NotFound
+from services.api.errors import Conflict, Invalid, NotFound, failure_message
 from services.api.executors import broker_status
 from services.api.limits import check_objective_allowed
 from services.api.metrics import ServiceMetrics
@@ -50,6 +52,10 @@ def study_public(row: StudyRow) -> schemas.StudyPublic:
         finished_at=row.finished_at, spec=spec)
 
 
+#: Seconds ``/healthz`` waits for the database before reporting it unresponsive.
+HEALTH_DB_TIMEOUT = 2.0
+
+
 class StudyService:
     """Operations on studies over a store, an orchestrator and a policy cache."""
 
@@ -59,6 +65,9 @@ class StudyService:
         self.orchestrator = orchestrator
         self.cache = cache
         self.metrics = metrics
+        # one database ping at a time: a stalled database holds one thread, not one per check
+        self._ping: futures.Future[None] | None = None
+        self._ping_lock = threading.Lock()
 
     # -- lifecycle -------------------------------------------------------------------------
     def create(self, spec: StudySpec, allowed_modules: Sequence[str] | None = None
@@ -183,14 +192,25 @@ class StudyService:
     # -- health ----------------------------------------------------------------------------
     def health(self) -> schemas.Health:
         """Reachability of the database and the broker."""
-        try:
-            self.store.ping()
-            database = "ok"
-        except Exception as exc:  # noqa: BLE001 - reported, not raised
-            database = f"error: {type(exc).__name__}: {exc}"
+        database = self._database_status(HEALTH_DB_TIMEOUT)
         broker = broker_status(self.orchestrator.executor)
         ok = database == "ok" and broker in ("ok", "local")
         return schemas.Health(status="ok" if ok else "degraded", database=database, broker=broker)
+
+    def _database_status(self, timeout: float) -> str:
+        """``ok``, or ``error: ...`` when the ping fails or has no answer within ``timeout``
+        seconds (a stalled server: the check waits on the ping already in flight)."""
+        with self._ping_lock:
+            if self._ping is None or self._ping.done():
+                self._ping = _in_daemon_thread(self.store.ping, "ctx-health-ping")
+            ping = self._ping
+        try:
+            ping.result(timeout)
+        except futures.TimeoutError:
+            return f"error: no answer within {timeout:g} s"
+        except Exception as exc:  # noqa: BLE001 - reported, not raised
+            return f"error: {failure_message(exc)}"
+        return "ok"
 
     # -- /policy ---------------------------------------------------------------------------
     def predict(self, study_id: str, contexts: Sequence[Sequence[float]],
@@ -212,6 +232,20 @@ class StudyService:
             raise Invalid(f"context: {context!r} is not a comma-separated list of numbers") \
                 from None
         return self.predict(study_id, [values], version).results[0]
+
+
+def _in_daemon_thread(fn: Callable[[], None], name: str) -> futures.Future[None]:
+    """``fn()`` in a daemon thread (one that never holds up the process's exit), as a future."""
+    fut: futures.Future[None] = futures.Future()
+
+    def body() -> None:
+        try:
+            fut.set_result(fn())
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiter
+            fut.set_exception(exc)
+
+    threading.Thread(target=body, name=name, daemon=True).start()
+    return fut
 
 
 def study_surrogate(store: Store, study_id: str, spec: StudySpec) -> dict | None:

@@ -1,15 +1,27 @@
-"""The policy: its artifact, and ``/policy`` answers for controllers (cached numpy policy)."""
+"""The policy: its artifact, and ``/policy`` answers for controllers (cached numpy policy).
+
+The ``/policy`` handlers are ``async``: a request whose policy is in memory
+(:meth:`PolicyCache.cached`, which never waits on the database once a study is cached) and whose
+batch is small is answered on the event loop (the fast path, ~1 ms); a first request of a
+study (a database read) or a batch of more than :data:`INLINE_CONTEXTS` contexts runs in the
+threadpool, so neither a stalled database nor a large batch holds the loop.
+"""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
+from starlette.concurrency import run_in_threadpool
 
 from services.api import schemas
 from services.api.deps import PolicyAuth, ServiceDep
 
 router = APIRouter(tags=["policy"], responses=schemas.ERROR_RESPONSES)
+
+#: A POST batch with more contexts than this is computed in the threadpool, off the event loop
+#: (100 contexts take ~0.2 ms; the body limit allows tens of thousands).
+INLINE_CONTEXTS = 64
 
 Version = Annotated[int | None, Query(ge=0, le=2**31 - 1, description="pin a policy version")]
 
@@ -29,7 +41,9 @@ async def get_policy(study_id: str, service: ServiceDep,
                                                    description="comma-separated values")],
                      version: Version = None) -> schemas.PolicyAnswer:
     """Adapted parameters for one context, ``?context=a,b`` in the spec's context order."""
-    return service.predict_one(study_id, context, version)
+    if service.cache.cached(study_id, version):
+        return service.predict_one(study_id, context, version)
+    return await run_in_threadpool(service.predict_one, study_id, context, version)
 
 
 @router.post("/policy/{study_id}", response_model=schemas.PolicyBatchAnswer,
@@ -38,4 +52,6 @@ async def get_policy(study_id: str, service: ServiceDep,
 async def post_policy(study_id: str, body: schemas.PolicyBatchRequest, service: ServiceDep,
                       version: Version = None) -> schemas.PolicyBatchAnswer:
     """Adapted parameters for each context of the body."""
-    return service.predict(study_id, body.contexts, version)
+    if len(body.contexts) <= INLINE_CONTEXTS and service.cache.cached(study_id, version):
+        return service.predict(study_id, body.contexts, version)
+    return await run_in_threadpool(service.predict, study_id, body.contexts, version)
