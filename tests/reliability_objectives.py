@@ -74,3 +74,22 @@ def nan_metric(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
     value = _BASE(z, theta, seed)["value"]
     return {"value": value, "extra": float("nan") if z[0] > FAIL_ABOVE else float(z[0]),
             "blowup": float("inf"), "fine": 2.0 * float(z[0])}
+
+
+_STARTED: dict[str, int] = {}
+
+
+def gated(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    """``synthetic.quadratic1d``; in this process, once ``CTX_TEST_GATE_AFTER`` runs have
+    started, every further run touches ``<CTX_TEST_GATE>.waiting`` and waits (up to 60 s) for
+    the file ``CTX_TEST_GATE`` to exist: a test holds a study at a known point, deterministically
+    (for the in-process executor, ``CTX_WORKERS=0``)."""
+    gate = os.environ.get("CTX_TEST_GATE")
+    if gate:
+        n = _STARTED[gate] = _STARTED.get(gate, 0) + 1
+        if n > int(os.environ.get("CTX_TEST_GATE_AFTER") or 0):
+            Path(gate + ".waiting").touch()
+            deadline = time.monotonic() + 60
+            while not Path(gate).exists() and time.monotonic() < deadline:
+                time.sleep(0.01)
+    return _BASE(z, theta, seed)

@@ -4,20 +4,27 @@ from __future__ import annotations
 
 import io
 import json
+import sys
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from matplotlib import image as mpimg
-from service_fixtures import TINY_SPEC, db_url, pg_url, wait_status  # noqa: F401
+from service_fixtures import ROOT, TINY_SPEC, db_url, pg_url, wait_status  # noqa: F401
 
 from ctxcore.policy import Policy
 from ctxcore.spec import StudySpec
+from services.api.db import Database
 from services.api.main import create_app
 from services.api.settings import Settings
+from services.api.store import Store
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
+    sys.path.insert(0, str(ROOT))
 
 
 @pytest.fixture
@@ -118,23 +125,65 @@ def test_completed_study_views(client: TestClient) -> None:
     assert "ctx_policy_request_seconds_count" in text
 
 
+def _wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def gate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """``tests.reliability_objectives:gated``: runs after the first ``after`` wait for the gate;
+    returns ``(set_after, gate path)``."""
+    path = tmp_path / "gate"
+    monkeypatch.setenv("CTX_TEST_GATE", str(path))
+
+    def after(n: int) -> None:
+        monkeypatch.setenv("CTX_TEST_GATE_AFTER", str(n))
+
+    after(0)
+    yield after, path
+    path.touch()  # never leave a run waiting
+
+
+def gated_client(db_url: str, **kw):  # noqa: F811
+    settings = Settings(database_url=db_url, workers=0, lease_ttl=5.0, policy_cache_ttl=0.1,
+                        objective_modules="tests.reliability_objectives", **kw)
+    return TestClient(create_app(settings))
+
+
+GATED = {**TINY_SPEC, "objective": {**TINY_SPEC["objective"],
+                                    "name": "tests.reliability_objectives:gated"}}
+
+
 @pytest.mark.timeout(120)
-def test_lifecycle_and_errors(client: TestClient) -> None:
-    spec = {**TINY_SPEC, "outer": {"iterations": 3, "initial": 1}}
-    sid = client.post("/studies", json=spec).json()["id"]
-    r = client.post(f"/studies/{sid}/pause")
-    assert r.status_code == 200 and r.json()["status"] == "paused"
-    assert client.post(f"/studies/{sid}/pause").status_code == 409
-    time.sleep(1.0)  # the runner stops between evaluations and lets go of the lease
-    done = client.get(f"/studies/{sid}").json()["progress"]["evaluations"]
-    time.sleep(0.5)
-    assert client.get(f"/studies/{sid}").json()["progress"]["evaluations"] == done
-    assert client.get(f"/studies/{sid}").json()["status"] == "paused"
-    # no policy yet: 409 on every policy view
-    if client.get(f"/studies/{sid}").json()["policy_version"] == 0:
+def test_lifecycle_and_errors(db_url: str, gate) -> None:  # noqa: F811
+    _, gate_file = gate  # the very first run waits: no evaluation can finish before the pause
+    spec = {**GATED, "outer": {"iterations": 3, "initial": 1}}
+    with gated_client(db_url) as client:
+        orchestrator = client.app.state.ctx.service.orchestrator
+        sid = client.post("/studies", json=spec).json()["id"]
+        _wait_for(Path(str(gate_file) + ".waiting").exists, 30, "the first run")
+        r = client.post(f"/studies/{sid}/pause")
+        assert r.status_code == 200 and r.json()["status"] == "paused"
+        assert client.post(f"/studies/{sid}/pause").status_code == 409
+        # no policy yet (no evaluation has finished): 409 on every policy view
+        assert client.get(f"/studies/{sid}").json()["policy_version"] == 0
         assert client.get(f"/policy/{sid}?context=1").status_code == 409
         assert client.get(f"/studies/{sid}/policy").status_code == 409
         assert client.get(f"/studies/{sid}/plots/policy.png").status_code == 409
+        # the runner finishes the evaluation in flight, then stops and lets go of the lease
+        gate_file.touch()
+        _wait_for(lambda: orchestrator.runner(sid) is None, 30, "the runner to stop")
+        body = client.get(f"/studies/{sid}").json()
+        assert body["status"] == "paused" and body["progress"]["evaluations"] == 1
+        time.sleep(0.5)
+        assert client.get(f"/studies/{sid}").json()["progress"]["evaluations"] == 1
+        _lifecycle_after_pause(client, sid)
+
+
+def _lifecycle_after_pause(client: TestClient, sid: str) -> None:
     r = client.post(f"/studies/{sid}/resume")
     assert r.status_code == 200 and r.json()["status"] in ("queued", "running")
     assert client.post(f"/studies/{sid}/resume").status_code == 409
@@ -185,23 +234,40 @@ def test_tokens_guard_writes_and_policy(tmp_path) -> None:
 
 
 @pytest.mark.timeout(180)
-def test_restart_resumes_running_study_deterministically(tmp_path) -> None:
+def test_restart_resumes_running_study_deterministically(tmp_path: Path, gate) -> None:
     import ctxcore
 
+    set_after, gate_file = gate
+    set_after(9)  # 3 evaluations of 3 runs, then the 4th evaluation's first run waits
     url = f"sqlite:///{tmp_path / 'restart.db'}"
-    settings = Settings(database_url=url, workers=0, lease_ttl=5.0)
-    with TestClient(create_app(settings)) as c:
-        sid = c.post("/studies", json=TINY_SPEC).json()["id"]
-        deadline = time.monotonic() + 60
-        while c.get(f"/studies/{sid}").json()["progress"]["evaluations"] < 3:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+    total = StudySpec.model_validate(GATED).total_evaluations
+    opened = threading.Event()
+    with gated_client(url) as c:
+        orchestrator = c.app.state.ctx.service.orchestrator
+        sid = c.post("/studies", json=GATED).json()["id"]
+        _wait_for(Path(str(gate_file) + ".waiting").exists, 60, "the 4th evaluation")
+        runner = orchestrator.runner(sid)
+        assert runner is not None
+
+        def open_when_stopping() -> None:  # the app's shutdown interrupts the runner first
+            runner.stop_event.wait(60)
+            gate_file.touch()
+            opened.set()
+
+        threading.Thread(target=open_when_stopping, daemon=True).start()
+    assert opened.is_set()
     # the app stopped mid-study: still "running", lease released, resumed by the next app
-    with TestClient(create_app(settings)) as c:
-        before = c.get(f"/studies/{sid}").json()
-        assert before["status"] in ("running", "completed")
+    db = Database(url)
+    try:
+        row = Store(db).get_study(sid)
+    finally:
+        db.dispose()
+    assert (row.status, row.lease_owner) == ("running", None)
+    assert 3 <= row.evaluations_done < total, row.evaluations_done
+    with gated_client(url) as c:
         body = wait_status(c, sid)
         assert body["status"] == "completed"
         evs = c.get(f"/studies/{sid}/evaluations").json()["data"]
     reference = ctxcore.run_study(StudySpec.model_validate(TINY_SPEC))
     assert [e["value"] for e in evs] == [e.value for e in reference.evaluations]
+    assert [e["variables"]["z"] for e in evs] == [e.request.z[0] for e in reference.evaluations]
