@@ -4,14 +4,17 @@ tokens on every write endpoint and on /policy; the import-path objective allowli
 from __future__ import annotations
 
 import copy
+import ipaddress
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from service_fixtures import TINY_SPEC, wait_status
+from service_fixtures import TINY_SPEC, start_serve, wait_status
 
+from bench.common import stop
 from ctxcore.spec import MAX_INNER_ITERATIONS, MAX_OUTER_ITERATIONS
 from services.api.main import create_app
 from services.api.settings import Settings
@@ -126,18 +129,33 @@ def test_policy_bad_contexts(app_client) -> None:
     assert [a["in_domain"] for a in r.json()["results"]] == [False, True]
 
 
-def test_unknown_study_and_no_policy_yet(app_client) -> None:
+def test_unknown_study_and_no_policy_yet(app_client, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
     client, _ = app_client
     for path in ("/studies/nope", "/studies/nope/evaluations", "/studies/nope/policy"):
         r = client.get(path)
         assert r.status_code == 404 and "nope" in r.json()["detail"], path
     assert client.get("/policy/nope", params={"context": "1"}).status_code == 404
     spec = {**TINY_SPEC, "outer": {"iterations": 3, "initial": 1}, "name": "nopolicy"}
+    # the gated objective holds the study's very first run: it cannot have a policy
+    gate = tmp_path / "gate"
+    monkeypatch.setenv("CTX_TEST_GATE", str(gate))
+    monkeypatch.setenv("CTX_TEST_GATE_AFTER", "0")
+    spec["objective"] = {**spec["objective"], "name": "tests.reliability_objectives:gated"}
     sid = client.post("/studies", json=spec).json()["id"]
-    client.post(f"/studies/{sid}/pause")
-    if client.get(f"/studies/{sid}").json()["policy_version"] == 0:
+    try:
+        deadline = time.monotonic() + 30
+        while not Path(f"{gate}.waiting").exists():
+            assert time.monotonic() < deadline, "the first run never started"
+            time.sleep(0.02)
+        assert client.get(f"/studies/{sid}").json()["policy_version"] == 0
         r = client.get(f"/policy/{sid}", params={"context": "1"})
         assert r.status_code == 409 and "no policy yet" in r.json()["detail"]
+        r = client.post(f"/policy/{sid}", json={"contexts": [[1.0]]})
+        assert r.status_code == 409 and "no policy yet" in r.json()["detail"]
+    finally:
+        client.post(f"/studies/{sid}/cancel")
+        gate.touch()
         assert client.get(f"/studies/{sid}/policy").status_code == 409
     client.post(f"/studies/{sid}/cancel")
 
@@ -237,8 +255,36 @@ def test_import_path_objectives_need_the_allowlist(tmp_path: Path) -> None:
         assert r.status_code == 422 and r.json()["errors"][0]["field"] == "objective.name"
 
 
-def test_server_binds_loopback_by_default_and_sql_is_parameterized() -> None:
-    assert Settings().host == "127.0.0.1"
+def _listening(port: int) -> list[str]:
+    """The local addresses of the TCP sockets listening on ``port`` (from /proc/net/tcp*)."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, _, hexport = local.partition(":")
+            if state == "0A" and int(hexport, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(addr)
+                # the kernel prints each 32-bit word in host (little-endian) order
+                words = [raw[i:i + 4][::-1] for i in range(0, len(raw), 4)]
+                found.append(str(ipaddress.ip_address(b"".join(words))))
+    return found
+
+
+def test_server_binds_loopback_by_default(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                          ) -> None:
+    """What a real ``ctx serve`` without ``CTX_HOST`` / ``--host`` listens on: 127.0.0.1."""
+    monkeypatch.delenv("CTX_HOST", raising=False)
+    proc, base = start_serve({"CTX_DATABASE_URL": f"sqlite:///{tmp_path / 'b.db'}",
+                              "CTX_WORKERS": "0"}, tmp_path / "serve.log")
+    try:
+        port = int(base.rsplit(":", 1)[1])
+        assert _listening(port) == ["127.0.0.1"]
+    finally:
+        stop(proc)
+    assert _listening(port) == []
+
+
+def test_sql_is_parameterized() -> None:
     # no SQL built from strings in the service: every query goes through SQLAlchemy
     # constructs with bound parameters
     import re
