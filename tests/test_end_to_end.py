@@ -38,13 +38,45 @@ class ConstantPolicy:
         return P()
 
 
-@pytest.mark.parametrize(("name", "error"), [("synthetic.quadratic1d", 0.064),
-                                             ("synthetic.nonsmooth", 0.448)])
-def test_constant_policy_reference(name, error):
-    obj = get(name).objective()
+def _test_contexts(obj, n: int, seed: int) -> np.ndarray:
+    """The held-out contexts ``policy_error`` documents: uniform on the box, ``default_rng``."""
+    low, high = obj.contexts.low, obj.contexts.high
+    return low + np.random.default_rng(seed).random((n, len(low))) * (high - low)
+
+
+def test_constant_policy_reference_quadratic1d_closed_form():
+    """z*(t) = 0.5 + 0.3 sin 3t lies inside [-1, 2], so the centre z = 0.5 is off by
+    0.3 |sin 3t| / 3 box widths: E over t ~ U[0, 2] is 0.1 (3 + cos 6) / 6 = 0.0660."""
+    obj = get("synthetic.quadratic1d").objective()
     centre = (obj.variables.low + obj.variables.high) / 2
-    assert policy_error(ConstantPolicy(centre), obj, 200, 0).mean_error == pytest.approx(error,
-                                                                                         abs=0.01)
+    assert centre.tolist() == [0.5]
+    t = _test_contexts(obj, 200, 0)[:, 0]
+    got = policy_error(ConstantPolicy(centre), obj, 200, 0).mean_error
+    assert got == pytest.approx(np.mean(0.1 * np.abs(np.sin(3 * t))), abs=1e-12)
+    many = policy_error(ConstantPolicy(centre), obj, 200_000, 1).mean_error
+    assert many == pytest.approx(0.1 * (3 + np.cos(6.0)) / 6, abs=5e-4)  # MC sd ~7e-5
+
+
+def test_constant_policy_reference_nonsmooth_brute_force():
+    """On ``synthetic.nonsmooth`` the minimizer of ``w1 |z|² + w2 |z - t|²`` over the box, by a
+    dense grid per coordinate (separable) on the normalized cost (w1 + w2 = 1 per context:
+    the minimizer is the same and stays identifiable where both weights are tiny)."""
+    obj = get("synthetic.nonsmooth").objective()
+    low, high = obj.variables.low, obj.variables.high
+    centre, width = (low + high) / 2, high - low
+    t = _test_contexts(obj, 200, 0)
+    w1 = 1 / (1 + np.exp(-10 * (t[:, 0] - 0.5)))
+    w2 = 1 / (1 + np.exp(-10 * (t[:, 1] + 0.5)))
+    a = (w1 / (w1 + w2))[:, None]
+    z_star = np.empty_like(t)
+    for i in range(2):
+        grid = np.linspace(low[i], high[i], 30_001)  # step 5e-4: 3.3e-5 box widths
+        cost = a * grid[None, :] ** 2 + (1 - a) * (grid[None, :] - t[:, i:i + 1]) ** 2
+        z_star[:, i] = grid[np.argmin(cost, axis=1)]
+    expected = np.mean(np.linalg.norm((centre - z_star) / width, axis=1))
+    got = policy_error(ConstantPolicy(centre), obj, 200, 0).mean_error
+    assert got == pytest.approx(expected, abs=1e-4)
+    assert got == pytest.approx(0.448, abs=0.01)  # the figure the module docstring quotes
 
 
 Q1D = ({"iterations": 5, "initial": 1}, {"iterations": 3, "initial": 4})
