@@ -103,7 +103,8 @@ def test_surrogate_cap_fifo_and_density():
     assert dens.outer.count(2) == 7
 
 
-def make_solution_model(kernel: str, q: int, n: int = 20, seed: int = 0) -> SolutionModel:
+def make_solution_model(kernel: str, q: int, n: int = 20, seed: int = 0,
+                        fit: bool = True) -> SolutionModel:
     contexts = Box.from_bounds([(-2, 2), (0, 4)], names=["a", "b"])
     variables = Box.from_bounds([(-2, 2)] * q, prefix="w")
     sm = SolutionModel(contexts, variables, kernel=kernel, dkl_steps=60)
@@ -112,7 +113,8 @@ def make_solution_model(kernel: str, q: int, n: int = 20, seed: int = 0) -> Solu
         t = contexts.from_unit(rng.random(2))
         z = np.array([np.sin(t[0]) + 0.3 * t[1] - 0.6, 0.8 * np.sin(t[0]) - 0.1 * t[1]])[:q]
         sm.add(t, np.clip(z + 0.02 * rng.normal(size=q), -2, 2))
-    sm.fit(seed=3)
+    if fit:
+        sm.fit(seed=3)
     return sm
 
 
@@ -194,3 +196,30 @@ def test_dkl_fit_is_seeded_and_warm_started():
     # The network has 3 hidden layers of 64 units.
     widths = [np.asarray(v).shape for k, v in pa.items() if k.endswith("weight")]
     assert widths == [(64, 2), (64, 64), (64, 64), (2, 64)]
+
+    # the warm start: a refit begins from the previous fit's parameters, exactly
+    starts: list[dict] = []
+    train = a._train
+
+    def spy(model, seed):
+        starts.append(get_params(model))
+        train(model, seed)
+
+    a._train = spy
+    fresh = make_solution_model("dkl", 2, seed=4, fit=False)
+    fresh._train = spy
+    fresh.fit(seed=3)  # cold: from the seeded initialization
+    cold_start, cold_end = starts[-1], fresh.params
+    a.fit(seed=3)  # warm, on unchanged data
+    warm_start, warm_end = starts[-1], a.params
+    assert warm_start.keys() == pa.keys()
+    for key in pa:
+        np.testing.assert_array_equal(np.asarray(warm_start[key]), np.asarray(pa[key]))
+    # the cold fit is the first fit again (same data, same seed); its start is not the
+    # previous parameters
+    for key in pa:
+        np.testing.assert_array_equal(np.asarray(cold_end[key]), np.asarray(pa[key]))
+
+    assert any(not np.array_equal(np.asarray(cold_start[k]), np.asarray(pa[k])) for k in pa)
+    # and it goes on from there: 60 more Adam steps on the same likelihood change the params
+    assert any(not np.array_equal(np.asarray(warm_end[k]), np.asarray(pa[k])) for k in pa)
