@@ -368,12 +368,11 @@ def test_hanging_batch_times_out_then_skipped(pg_url: str, broker: str, marks: P
         evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
     failed = [e for e in evs if e["status"] == "failed"]
     assert failed
-    # the worker's soft time limit stopped each hanging run (no 60 s sleep was waited out)
+    # the worker's soft time limit (1 s) stopped each hanging run, well before the runner's own
+    # wait (timeout + 2 x grace = 3 s) would have: no 60 s sleep was waited out
     assert elapsed < 60 * len(failed)
-    for e in failed:
-        assert "SoftTimeLimitExceeded" in e["error"] or "timed out" in e["error"], e["error"]
-    # the same rule as run_study on the equivalent raising objective
-    _check_failure_rule(evs, _batches(pg_url), "", attempts=2, spec=spec)
+    # the same rule as run_study on the equivalent raising objective, with the soft limit's reason
+    _check_failure_rule(evs, _batches(pg_url), "SoftTimeLimitExceeded", attempts=2, spec=spec)
 
 
 # -- 5. two API processes on one database ----------------------------------------------------
@@ -428,9 +427,58 @@ def test_two_api_processes_one_driver_and_takeover(pg_url: str, process_group,  
 
 
 # -- 6. a duplicated delivery --------------------------------------------------------------------
+DUPLICATED = 2  # the first tasks of the study, each published twice with the same task id
+
+
+@pytest.mark.timeout(150)
+def test_task_delivered_twice_through_the_broker_is_stored_once(
+        pg_url: str, broker: str, marks: Path, process_group, tmp_path: Path) -> None:  # noqa: F811
+    """One task message published twice on the broker with the same task id (what a Redis
+    redelivery or a producer retry does): the worker runs both, the client and the store keep
+    one result; the study ends with an undisturbed run's evaluations."""
+    from celery import Celery
+    from celery.signals import after_task_publish
+
+    process_group.append(start_worker(broker, tmp_path / "worker.log"))
+    publisher = Celery("dup-publisher", broker=broker)
+    publisher.conf.update(task_serializer="json", accept_content=["json"])
+    duplicated: list[str] = []
+
+    def publish_again(sender=None, headers=None, body=None, **_):
+        task_id = (headers or {}).get("id")
+        if sender != "ctx.run_batch" or len(duplicated) >= DUPLICATED or task_id in duplicated:
+            return
+        duplicated.append(task_id)  # before publishing: this handler sees that publish too
+        args, kwargs, _embed = body
+        publisher.send_task("ctx.run_batch", args=args, kwargs=kwargs, task_id=task_id)
+
+    after_task_publish.connect(publish_again, weak=False)
+    spec = {**SPEC, "outer": {"iterations": 1, "initial": 1}}
+    settings = Settings(database_url=pg_url, broker_url=broker, objective_modules=MODULE)
+    try:
+        with TestClient(create_app(settings)) as client:
+            sid = client.post("/studies", json=spec).json()["id"]
+            body = wait_status(client, sid, timeout=120)
+            assert body["status"] == "completed", body
+            evs = client.get(f"/studies/{sid}/evaluations").json()["data"]
+    finally:
+        after_task_publish.disconnect(publish_again)
+    assert len(duplicated) == DUPLICATED
+    ref = reference(spec)
+    assert_same_evaluations(evs, ref)
+    n_runs = 2 * len(ref.evaluations)
+    # the worker ran every duplicated task twice (one run each: batch_size 1) ...
+    assert len(_pids(marks)) == n_runs + DUPLICATED
+    # ... and one result per batch was kept: no resubmission, one run row per run
+    batches = stored_once(pg_url, len(ref.evaluations), 2)
+    assert all(b.attempts == 1 for b in batches)
+    assert body["progress"]["simulations"] == n_runs
+
+
 @pytest.mark.timeout(120)
-def test_duplicate_delivery_changes_nothing(pg_url: str, broker: str,  # noqa: F811
-                                            process_group, tmp_path: Path) -> None:  # noqa: F811
+def test_store_keeps_one_result_one_tell_and_fences(pg_url: str, broker: str,  # noqa: F811
+                                                    process_group, tmp_path: Path  # noqa: F811
+                                                    ) -> None:
     from services.api.db import upgrade
     from services.api.executors import CeleryExecutor
     from services.api.store import EvaluationOutcome, Store
@@ -445,7 +493,7 @@ def test_duplicate_delivery_changes_nothing(pg_url: str, broker: str,  # noqa: F
         eval_id, _ = store.open_evaluation(study.id, 0, 0, 0, "sobol", [0.3], [1.1], [7, 8],
                                            [[7], [8]])
         handle = ctxcore.objectives.get(f"{MODULE}:slow")
-        # the same task sent twice by hand: both deliveries run, the second store is a no-op
+        # two results for one batch key (two tasks): the second store is a no-op
         batch = Batch.repeat(handle, [0.3], [1.1], [7])
         first = executor.submit(batch).result(60)
         second = executor.submit(batch).result(60)
