@@ -41,7 +41,7 @@ def serve(host: str = typer.Option(None, help="bind address (default CTX_HOST or
         settings = Settings()
     except ValidationError as exc:
         _fail(f"bad configuration: {exc}")
-    uvicorn.run("services.api.main:create_app", factory=True, host=host or settings.host,
+    uvicorn.run("services.api.main:serve_app", factory=True, host=host or settings.host,
                 port=port or settings.port, log_level=log_level)
 
 

@@ -11,6 +11,7 @@ SIGCONT at the end: the hung request gets its answer.
 
 from __future__ import annotations
 
+import gc
 import glob
 import os
 import shutil
@@ -31,7 +32,7 @@ from service_fixtures import TINY_SPEC, fail_or_skip, free_port, start_serve, wa
 from bench.common import stop
 from ctxcore.policy import Policy
 
-BOUND = 0.200  # seconds, each /policy answer while frozen (goal p50 <= 2 ms; before: a hang)
+BOUND = 0.100  # seconds, each /policy answer while frozen (goal p50 <= 2 ms; before: a hang)
 TTL = 0.2  # CTX_POLICY_CACHE_TTL: the cache is stale (and revalidates) during the whole freeze
 
 
@@ -99,6 +100,27 @@ def private_pg() -> Iterator[PrivatePostgres]:
         shutil.rmtree(root, ignore_errors=True)
 
 
+def _state(pid: int) -> str:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+
+
+def _query_while_frozen(client: httpx.Client, sid: str, version: int, expected: float,
+                        t_frozen: float) -> list[float]:
+    """GET and POST /policy until 4 s after the freeze (past /healthz's 2 s database timeout);
+    each must answer the cached version. Returns the latencies."""
+    latencies = []
+    while time.monotonic() - t_frozen < 4.0:
+        dt, r = _timed(client, "GET", f"/policy/{sid}", params={"context": "0.7"})
+        assert r.status_code == 200, r.text
+        assert r.json()["policy_version"] == version
+        assert r.json()["variables"]["z"] == pytest.approx(expected, abs=1e-12)
+        latencies.append(dt)
+        dt, r = _timed(client, "POST", f"/policy/{sid}", json={"contexts": [[0.7]]})
+        assert r.status_code == 200 and r.json()["policy_version"] == version
+        latencies.append(dt)
+    return latencies
+
+
 def _timed(client: httpx.Client, method: str, url: str, **kw) -> tuple[float, httpx.Response]:
     t0 = time.perf_counter()
     r = client.request(method, url, **kw)
@@ -148,24 +170,21 @@ def test_policy_answers_from_cache_while_the_database_is_frozen(private_pg: Priv
                 t.start()
             time.sleep(2 * TTL)  # the cached entry is stale: every request revalidates
             latencies = []
-            while time.monotonic() - t_frozen < 4.0:  # past /healthz's 2 s database timeout
-                dt, r = _timed(client, "GET", f"/policy/{sid}", params={"context": "0.7"})
-                assert r.status_code == 200, r.text
-                assert r.json()["policy_version"] == version
-                assert r.json()["variables"]["z"] == pytest.approx(expected, abs=1e-12)
+            gc.disable()  # this process's collector is not what is measured (a full collection
+            try:          # of pytest's heap took ~50 ms, always at the same request)
+                latencies += _query_while_frozen(client, sid, version, expected, t_frozen)
+                # a large batch (computed in the threadpool) while frozen, then the loop is free
+                t_big, r = _timed(client, "POST", f"/policy/{sid}", json={"contexts": big})
+                assert r.status_code == 200 and len(r.json()["results"]) == len(big)
+                dt, r = _timed(client, "GET", f"/policy/{sid}", params={"context": "1.5"})
+                assert r.status_code == 200
                 latencies.append(dt)
-                dt, r = _timed(client, "POST", f"/policy/{sid}", json={"contexts": [[0.7]]})
-                assert r.status_code == 200 and r.json()["policy_version"] == version
-                latencies.append(dt)
-            # a large batch (computed in the threadpool) while frozen, then the loop is free
-            t_big, r = _timed(client, "POST", f"/policy/{sid}", json={"contexts": big})
-            assert r.status_code == 200 and len(r.json()["results"]) == len(big)
-            dt, r = _timed(client, "GET", f"/policy/{sid}", params={"context": "1.5"})
-            assert r.status_code == 200
-            latencies.append(dt)
+            finally:
+                gc.enable()
             threads[1].join(30)
             assert "response" not in hung  # the database request is still waiting
-            assert all(p.exists() for p in (Path(f"/proc/{frozen[0]}"),))
+            # still frozen all along: every PostgreSQL process is stopped (state T)
+            assert {_state(pid) for pid in frozen} == {"T"}
 
             lat = np.array(latencies) * 1e3
             print(f"\n/policy while frozen: {len(lat)} requests, p50 {np.median(lat):.2f} ms, "

@@ -41,7 +41,6 @@ class FieldInvalid(Invalid):
         self.message = message
 
 
-
 def failure_message(exc: BaseException) -> str:
     """A study's ``error`` text for an unexpected exception: ``Type: message``, but for a
     database error only the driver's first line (SQLAlchemy's text carries the SQL statement
