@@ -67,6 +67,26 @@ class PrivatePostgres:
                                          + (self.dir / "postgres.log").read_text()[-2000:])
                 time.sleep(0.2)
 
+    def pids(self) -> list[int]:
+        """The postmaster and its children (backends, checkpointer, ...)."""
+        master = self._postmaster_pid()
+        children = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == master:
+                children.append(int(stat.parent.name))
+        return [master, *children]
+
+    def signal(self, sig: int) -> list[int]:
+        """Send ``sig`` to the postmaster and each of its children; returns their pids."""
+        pids = self.pids()
+        for pid in pids:
+            os.kill(pid, sig)
+        return pids
+
     def _signal_all(self, sig: int) -> None:
         assert self.proc is not None
         os.killpg(self.proc.pid, sig)  # the postmaster and every backend
