@@ -15,6 +15,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import deque
 from concurrent import futures
 from typing import Any
 
@@ -74,6 +75,8 @@ class CeleryExecutor(Executor):
     fails it with ``RuntimeError`` (a counted attempt). While the backend is unreachable the
     pending tasks are remembered; once it answers again those whose result is not there fail
     with :class:`BatchLost` (resubmitted without counting). A cancelled future revokes its task.
+    Every 5 s the pending tasks' worker nodes are checked against their heartbeats
+    (``services/keys.py``): the tasks of a lost worker host fail with :class:`WorkerLost`.
     """
 
     def __init__(self, broker_url: str, backend_url: str | None = None, *,
@@ -102,9 +105,9 @@ class CeleryExecutor(Executor):
         self._requests: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
         self._closed = threading.Event()
         self._waiter: threading.Thread | None = None
-        #: Size in bytes of each task message this executor published (its JSON body plus its
-        #: headers, as Celery's ``before_task_publish`` signal sees them).
-        self.sent_bytes: list[int] = []
+        #: Size in bytes of the last 100,000 task messages this executor published (JSON body
+        #: plus headers, as Celery's ``before_task_publish`` signal sees them).
+        self.sent_bytes: deque[int] = deque(maxlen=100_000)
         from celery.signals import before_task_publish
 
         before_task_publish.connect(self._measure, weak=False)
