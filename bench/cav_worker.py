@@ -21,7 +21,7 @@ from ctxcore.objectives.cav import CavParams, HdvObservation, IrlEstimator, run_
 from ctxcore.objectives.cav import mpc as mpc_mod
 from ctxcore.objectives.cav import sim as sim_mod
 
-FAST_STATUSES = ("fast", "aug", "nonconvex")  # steps solved by the SQP tries of fast.py
+FAST_STATUSES = ("fast", "aug", "nonconvex", "cold")  # steps solved by the SQP tries of fast.py
 
 
 def main() -> None:
@@ -73,7 +73,9 @@ def main() -> None:
             "metrics": run_metrics(traj, params), "run_s": run_s,
             "mpc_ms": traj.mpc_ms.tolist(), "steps": len(steps),
             "warm_steps": sum(w for w, _ in steps), "warm_ipopt_steps": warm_ipopt,
-            "cold_steps": sum(not w for w, _ in steps), "hdv_s": hdv_s, "hdv": hdv,
+            "cold_steps": sum(not w for w, _ in steps),
+            "cold_ipopt_steps": sum(not w and s not in FAST_STATUSES for w, s in steps),
+            "hdv_s": hdv_s, "hdv": hdv,
         }), flush=True)
 
 

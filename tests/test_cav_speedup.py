@@ -37,11 +37,14 @@ def _advance(state, u, w2):
 
 
 def test_same_inputs_on_closed_loop_states():
+    """Warm steps from the same cold solution (IPOPT's; cold starts: the next test)."""
     rng = np.random.default_rng(7)
     compared = fast_steps = 0
     for _ in range(6):
         fast, plain = CavMPC(fast=True), CavMPC(fast=False)
         state, w1, w2 = _random_case(rng, (-2.0, -1.5), (0.2, 0.5))
+        state = _advance(state, plain.solve(state, w1, w2).u, w2)
+        fast._x, fast._lam_x, fast._lam_g = plain._x, plain._lam_x, plain._lam_g
         for _ in range(40):
             sf = fast.solve(state, w1, w2)
             sp = plain.solve(state, w1, w2)
@@ -56,19 +59,51 @@ def test_same_inputs_on_closed_loop_states():
     assert compared >= 100 and fast_steps >= compared // 2  # the fast path did most steps
 
 
+def test_cold_starts_are_checked_kkt_points_mostly_ipopts():
+    """The first step of a run: the compiled SQP from ``CavMPC._cold_starts`` instead of the
+    cold IPOPT solve. Every accepted answer is feasible and a KKT point by the numpy check;
+    most are IPOPT's solution (the others another local optimum), few go to IPOPT."""
+    entry = get_solvers(20, 0.2, 0.5, 1e-6, 0.2)
+    params = CavParams()
+    rng = np.random.default_rng(3)
+    cold = same = 0
+    for _ in range(40):
+        state, w1, w2 = _random_case(rng, (params.p0_low, params.p0_high),
+                                     (params.v0_low, params.v0_high))
+        new, ref = CavMPC(fast=True), CavMPC(fast=False)
+        sn, sr = new.solve(state, w1, w2), ref.solve(state, w1, w2)
+        if sn.status != "cold":
+            assert new.cold_fast_steps == 0
+            continue
+        cold += 1
+        same += abs(sn.u - sr.u) <= 1e-4
+        par = np.r_[state, w1, w2, 1.0]
+        assert new.cold_fast_steps == 1
+        assert new.violation(new._x, np.asarray(state)) <= 1e-6
+        assert fastmod.kkt_residual(entry["kkt"], new._x, par, new._lam_x, new._lam_g,
+                                    new._lbx, new._ubx, new._lbg, new._ubg) <= fastmod.KKT_TOL
+    assert cold >= 30 and same >= 0.8 * cold, (cold, same)
+
+
 def test_same_metrics_on_seeded_runs():
+    """Same metrics as the IPOPT path, except on runs where a step took another local optimum
+    (the cold SQP's first step mostly: on the first steps of 200 seeded runs 5 of its answers
+    differed from IPOPT's beyond tolerance, each with a lower MPC cost): at most one of ten
+    here, and safety the same on all (``bench/bench_cav.py`` compares 200 runs' statistics)."""
     params = CavParams()
     rng = np.random.default_rng(0)
+    same = 0
     for seed in range(10):
         z, theta = rng.uniform(-2, 2, 2), rng.uniform(-2, 2, 2)
         with config.override(cav_fast=True):
             mf = run_metrics(simulate(params, z, theta, seed), params)
         with config.override(cav_fast=False):
             mp = run_metrics(simulate(params, z, theta, seed), params)
-        for key in ("travel_time", "accel_integral"):
-            assert mf[key] == pytest.approx(mp[key], rel=1e-3)
         assert mf["safe"] == mp["safe"]
-        assert abs(mf["g_coll"] - mp["g_coll"]) <= 1e-4
+        same += (all(mf[k] == pytest.approx(mp[k], rel=1e-3)
+                     for k in ("travel_time", "accel_integral"))
+                 and abs(mf["g_coll"] - mp["g_coll"]) <= 1e-4)
+    assert same >= 9
 
 
 def test_kkt_check_rejects_a_wrong_point():

@@ -28,8 +28,9 @@ the augmented NLP that penalizes the constraints active in the warm start (same 
 QPs), then the uncompiled SQP with ``ipqp`` QPs — each one call of a checked-step function that
 also computes the KKT error and the feasibility of its answer, accepted only at a KKT point of
 eq. (14) within ``KKT_TOL`` with violations ``≤ FEAS_TOL``; otherwise the IPOPT path above runs
-unchanged. Cold starts always use IPOPT. ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the
-plain IPOPT controller.
+unchanged. Cold starts (the first step of a run, or after a reset) try the compiled SQP from a
+few initial guesses (``CavMPC._cold_starts``; status ``"cold"``), checked the same way, then
+IPOPT. ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
 
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
@@ -181,10 +182,11 @@ class CavMPC:
     fast: bool | None = None  # SQP warm steps (``fast.py``); None: on unless CTX_CAV_FAST=0
     fast_steps: int = field(default=0, repr=False)  # steps solved by the SQP path
     nonconvex_steps: int = field(default=0, repr=False)  # of which by the ipqp SQP
+    cold_fast_steps: int = field(default=0, repr=False)  # of which cold starts (_cold_starts)
     _x: np.ndarray | None = field(default=None, repr=False)
     _lam_x: np.ndarray | None = field(default=None, repr=False)
     _lam_g: np.ndarray | None = field(default=None, repr=False)
-    _prev: Any = field(default=None, repr=False)  # the last fast step's output DM, if any
+    _prev: np.ndarray | None = field(default=None, repr=False)  # the last fast step's output
 
     def __post_init__(self) -> None:
         if self.fast is None:
@@ -195,8 +197,23 @@ class CavMPC:
         self._ubx = np.full(2 * h, self.u_max)
         self._lbg = np.concatenate([np.full(h, self.v_min), np.full(h, -np.inf)])
         self._ubg = np.concatenate([np.full(h, self.v_max), np.zeros(h)])
-        self._bounds_dm = ca.DM(np.concatenate([self._lbx, self._ubx, self._lbg, self._ubg]))
         self._out_size = step_size(2 * h, 2 * h, h)
+        # the fast steps' arguments and result live in these arrays, bound once to each step
+        # function's buffer: a call then converts nothing (DM(par), call() and full() cost
+        # ~3x the compiled step itself)
+        self._in_prev = np.zeros(self._out_size)
+        self._in_par = np.zeros(9)
+        self._in_bounds = np.concatenate([self._lbx, self._ubx, self._lbg, self._ubg])
+        self._res = np.zeros(self._out_size)
+        self._buffers: dict[str, tuple[Any, Any]] = {}
+        if self.fast:
+            for key in ("fast", "aug", "nonconvex"):
+                if key in self._solvers:
+                    buf, call = self._solvers[key].buffer()
+                    for i, arr in enumerate((self._in_prev, self._in_par, self._in_bounds)):
+                        buf.set_arg(i, memoryview(arr))
+                    buf.set_res(0, memoryview(self._res))
+                    self._buffers[key] = (buf, call)
         # condensed dynamics (dynamics.rollout): p_k = p0 + k dt v0 + C a, v_k = v0 + dt L a
         k = np.arange(1, h + 1)[:, None]
         j = np.arange(h)[None, :]
@@ -250,22 +267,31 @@ class CavMPC:
         """
         h = self.horizon
         state = np.asarray(state, float)
-        par = np.concatenate([state, np.asarray(w1, float), np.asarray(w2, float), [self.w12]])
         t0 = time.perf_counter()
+        par = self._in_par
+        par[:4] = state
+        par[4:6] = w1
+        par[6:8] = w2
+        par[8] = self.w12
         warm = self._x is not None
-        if warm and self.fast and "fast" in self._solvers:
-            par_dm = ca.DM(par)
-            for key in ("fast", "aug", "nonconvex"):
-                out = self._try_fast(key, par_dm)
+        if self._buffers:
+            tries = ([(key, None) for key in ("fast", "aug", "nonconvex")] if warm
+                     else [("fast", guess) for guess in self._cold_starts(state)])
+            for key, prev in tries:
+                out = self._try_fast(key, prev)
                 if out is not None:
                     self.fast_steps += 1
                     self.nonconvex_steps += key == "nonconvex"
+                    self.cold_fast_steps += not warm
+                    if not warm:
+                        key = "cold"
                     n = 2 * h  # out = [x; lam_x; lam_g; kkt; viol; p1; v1; p2; v2]
                     self._x, self._lam_x, self._lam_g = out[:n], out[n:2 * n], out[2 * n:3 * n]
                     p1, v1, p2, v2 = (out[3 * n + 2 + i * (h + 1):3 * n + 2 + (i + 1) * (h + 1)]
                                       for i in range(4))
-                    return MPCSolution(out[:h].copy(), out[h:n].copy(), p1, v1, p2, v2, key,
+                    return MPCSolution(out[:h], out[h:n], p1, v1, p2, v2, key,
                                        "hard", (time.perf_counter() - t0) * 1e3, 0)
+        par = par.copy()  # IPOPT's argument: not the buffer the next step overwrites
         if warm:
             args = {"x0": self._shift(self._x, 2, h), "p": par, "lbx": self._lbx,
                     "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg,
@@ -308,31 +334,61 @@ class CavMPC:
         return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
                            iters)
 
-    def _try_fast(self, key: str, par_dm: Any) -> np.ndarray | None:
-        """A checked SQP warm step of ``fast.py`` (``key``: the compiled ``fast`` one or the
-        ``nonconvex`` one): its output if finite, feasible and KKT to tolerance, else None."""
-        prev = self._prev
+    def _cold_starts(self, state: np.ndarray) -> list[Any]:
+        """The cold SQP's initial guesses, in the layout of :func:`checked_step`'s ``prev``
+        (pre-shifted: its shift is the guess), tried in this order: both cars coast (the
+        IPOPT cold start), the HDV brakes to a stop while the CAV coasts, the CAV brakes to a
+        stop while the HDV coasts (multipliers zero). From a coasting guess that brings both
+        cars near the conflict point together the Hessian of the log barrier is indefinite
+        and ``daqp`` fails; a guess in which one car yields usually avoids that. Measured on
+        the first steps of 200 seeded runs: 182 accepted (74 from the first guess, 0.1–0.2 ms
+        a try against ~7 ms for IPOPT's cold solve); 177 are IPOPT's solution (within its
+        tolerance), 5 another local optimum, each with a lower MPC cost than IPOPT's."""
+        h = self.horizon
+        guesses = []
+        for stops in (None, 1, 0):  # the car index (0: CAV, 1: HDV) that brakes, if any
+            buf = np.zeros(self._out_size)
+            if stops is not None:
+                v = state[2 * stops + 1]
+                seg = buf[stops * h:(stops + 1) * h]
+                for k in range(1, h):  # seg[k] is step k-1 of the guess (pre-shifted)
+                    seg[k] = max(self.u_min, -v / self.dt)
+                    v += self.dt * seg[k]
+                seg[0] = seg[1]
+            guesses.append(buf)
+        return guesses
+
+    def _try_fast(self, key: str, prev: np.ndarray | None = None) -> np.ndarray | None:
+        """A checked SQP step of ``fast.py`` (``key``: the compiled ``fast`` or ``aug`` one or
+        the ``nonconvex`` one) from ``prev`` (default: the warm start): its output if finite,
+        feasible and KKT to tolerance, else None."""
+        if prev is None:
+            prev = self._prev
         if prev is None:  # the last step was IPOPT's: its solution in checked_step's layout
             assert self._x is not None and self._lam_x is not None and self._lam_g is not None
-            buf = np.zeros(self._out_size)
+            prev = np.zeros(self._out_size)
             n = self._x.size
-            buf[:n], buf[n:2 * n], buf[2 * n:2 * n + self._lam_g.size] = (
+            prev[:n], prev[n:2 * n], prev[2 * n:2 * n + self._lam_g.size] = (
                 self._x, self._lam_x, self._lam_g)
-            prev = ca.DM(buf)
-        try:  # positional DMs: a dict of numpy arrays costs more than the solve itself
+        self._in_prev[:] = prev
+        buf, call = self._buffers[key]
+        try:
             if key == "nonconvex":
                 with quiet_stderr():  # ipqp's LDLᵀ warns on exact zero pivots (fast.py)
-                    out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
+                    call()
             else:
-                out_dm = self._solvers[key].call([prev, par_dm, self._bounds_dm])[0]
+                call()
         except Exception:  # noqa: BLE001 - the IPOPT path takes over
             return None
-        out = out_dm.full().ravel()
+        if buf.ret() != 0:  # an evaluation error (the result buffer is not written then)
+            return None
+        res = self._res
         n = 6 * self.horizon
         # NaN fails both comparisons, so a non-finite KKT error or violation is rejected too
-        if not (out[n] <= KKT_TOL and out[n + 1] <= FEAS_TOL and np.isfinite(out).all()):
+        if not (res[n] <= KKT_TOL and res[n + 1] <= FEAS_TOL and np.isfinite(res).all()):
             return None
-        self._prev = out_dm
+        out = res.copy()
+        self._prev = out
         return out
 
     def _default(self, state: np.ndarray) -> np.ndarray:
