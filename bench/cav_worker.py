@@ -21,7 +21,7 @@ from ctxcore.objectives.cav import CavParams, HdvObservation, IrlEstimator, run_
 from ctxcore.objectives.cav import mpc as mpc_mod
 from ctxcore.objectives.cav import sim as sim_mod
 
-FAST_STATUSES = ("fast", "aug", "nonconvex", "cold")  # steps solved by the SQP tries of fast.py
+FAST_STATUSES = ("fast", "aug", "nonconvex", "cold", "restart")  # solved by fast.py's SQPs
 
 
 def main() -> None:

@@ -37,9 +37,11 @@ def _advance(state, u, w2):
 
 
 def test_same_inputs_on_closed_loop_states():
-    """Warm steps from the same cold solution (IPOPT's; cold starts: the next test)."""
+    """Warm steps from the same cold solution (IPOPT's; cold starts: the next test) give
+    IPOPT's input, except restarts (``CavMPC._fast_tries``: another local optimum allowed),
+    which are rare; after one the fast controller takes IPOPT's warm start again."""
     rng = np.random.default_rng(7)
-    compared = fast_steps = 0
+    compared = fast_steps = restarts = 0
     for _ in range(6):
         fast, plain = CavMPC(fast=True), CavMPC(fast=False)
         state, w1, w2 = _random_case(rng, (-2.0, -1.5), (0.2, 0.5))
@@ -49,14 +51,20 @@ def test_same_inputs_on_closed_loop_states():
             sf = fast.solve(state, w1, w2)
             sp = plain.solve(state, w1, w2)
             assert sf.mode == sp.mode
-            assert abs(sf.u - sp.u) <= 1e-4
             compared += 1
+            if sf.status == "restart":
+                restarts += 1
+                fast._x, fast._lam_x, fast._lam_g = plain._x, plain._lam_x, plain._lam_g
+                fast._prev = None
+            else:
+                assert abs(sf.u - sp.u) <= 1e-4
             state = _advance(state, sp.u, w2)
             if state[0] >= 1.0:
                 break
         assert plain.fast_steps == 0
         fast_steps += fast.fast_steps
     assert compared >= 100 and fast_steps >= compared // 2  # the fast path did most steps
+    assert restarts <= 0.05 * compared, (restarts, compared)
 
 
 def test_cold_starts_are_checked_kkt_points_mostly_ipopts():

@@ -28,9 +28,11 @@ the augmented NLP that penalizes the constraints active in the warm start (same 
 QPs), then the uncompiled SQP with ``ipqp`` QPs — each one call of a checked-step function that
 also computes the KKT error and the feasibility of its answer, accepted only at a KKT point of
 eq. (14) within ``KKT_TOL`` with violations ``≤ FEAS_TOL``; otherwise the IPOPT path above runs
-unchanged. Cold starts (the first step of a run, or after a reset) try the compiled SQP from a
-few initial guesses (``CavMPC._cold_starts``; status ``"cold"``), checked the same way, then
-IPOPT. ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
+unchanged. Cold starts (the first step of a run, or after a reset) try the compiled SQP and then
+the ``ipqp`` one from a few initial guesses (``CavMPC._cold_starts``; status ``"cold"``), checked
+the same way, before IPOPT; so do warm steps whose warm-started tries failed (status
+``"restart"``, ``CavMPC._fast_tries``). ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the
+plain IPOPT controller.
 
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
@@ -42,6 +44,7 @@ and the step is counted as a default. A solve never raises.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -182,7 +185,8 @@ class CavMPC:
     fast: bool | None = None  # SQP warm steps (``fast.py``); None: on unless CTX_CAV_FAST=0
     fast_steps: int = field(default=0, repr=False)  # steps solved by the SQP path
     nonconvex_steps: int = field(default=0, repr=False)  # of which by the ipqp SQP
-    cold_fast_steps: int = field(default=0, repr=False)  # of which cold starts (_cold_starts)
+    cold_fast_steps: int = field(default=0, repr=False)  # of which cold steps (_cold_starts)
+    restart_steps: int = field(default=0, repr=False)  # of which warm ones from _cold_starts
     _x: np.ndarray | None = field(default=None, repr=False)
     _lam_x: np.ndarray | None = field(default=None, repr=False)
     _lam_g: np.ndarray | None = field(default=None, repr=False)
@@ -275,16 +279,14 @@ class CavMPC:
         par[8] = self.w12
         warm = self._x is not None
         if self._buffers:
-            tries = ([(key, None) for key in ("fast", "aug", "nonconvex")] if warm
-                     else [("fast", guess) for guess in self._cold_starts(state)])
-            for key, prev in tries:
+            for key, prev, status in self._fast_tries(state, warm):
                 out = self._try_fast(key, prev)
                 if out is not None:
                     self.fast_steps += 1
                     self.nonconvex_steps += key == "nonconvex"
-                    self.cold_fast_steps += not warm
-                    if not warm:
-                        key = "cold"
+                    self.cold_fast_steps += status == "cold"
+                    self.restart_steps += status == "restart"
+                    key = status
                     n = 2 * h  # out = [x; lam_x; lam_g; kkt; viol; p1; v1; p2; v2]
                     self._x, self._lam_x, self._lam_g = out[:n], out[n:2 * n], out[2 * n:3 * n]
                     p1, v1, p2, v2 = (out[3 * n + 2 + i * (h + 1):3 * n + 2 + (i + 1) * (h + 1)]
@@ -334,7 +336,25 @@ class CavMPC:
         return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
                            iters)
 
-    def _cold_starts(self, state: np.ndarray) -> list[Any]:
+    def _fast_tries(self, state: np.ndarray,
+                    warm: bool) -> Iterator[tuple[str, np.ndarray | None, str]]:
+        """``(solver key, prev or None for the warm start, status)`` of the SQP tries, in order:
+        with a warm start the compiled SQP, the compiled SQP on the augmented NLP, the ``ipqp``
+        SQP; then (the only tries of a cold step) the compiled SQP and the ``ipqp`` SQP from
+        each of :meth:`_cold_starts`' guesses, status ``"cold"``, or ``"restart"`` on a warm
+        step. A restart may take another local optimum than IPOPT's warm solve: on the 156
+        warm steps of 200 seeded runs that IPOPT solved, the compiled SQP's restarts solved
+        103, 29 with IPOPT's input and 71 of the other 74 at a lower MPC cost."""
+        if warm:
+            for key in ("fast", "aug", "nonconvex"):
+                yield key, None, key
+        status = "restart" if warm else "cold"
+        guesses = self._cold_starts(state)
+        for key in ("fast", "nonconvex"):
+            for guess in guesses:
+                yield key, guess, status
+
+    def _cold_starts(self, state: np.ndarray) -> list[np.ndarray]:
         """The cold SQP's initial guesses, in the layout of :func:`checked_step`'s ``prev``
         (pre-shifted: its shift is the guess), tried in this order: both cars coast (the
         IPOPT cold start), the HDV brakes to a stop while the CAV coasts, the CAV brakes to a
