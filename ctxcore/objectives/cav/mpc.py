@@ -30,9 +30,9 @@ also computes the KKT error and the feasibility of its answer, accepted only at 
 eq. (14) within ``KKT_TOL`` with violations ``≤ FEAS_TOL``; otherwise the IPOPT path above runs
 unchanged. Cold starts (the first step of a run, or after a reset) try the compiled SQP and then
 the ``ipqp`` one from a few initial guesses (``CavMPC._cold_starts``; status ``"cold"``), checked
-the same way, before IPOPT; so do warm steps whose warm-started tries failed (status
-``"restart"``, ``CavMPC._fast_tries``). ``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the
-plain IPOPT controller.
+the same way, before IPOPT; warm steps whose two compiled tries fail try the compiled SQP from
+those guesses before the ``ipqp`` SQP (status ``"restart"``; the order: ``CavMPC._fast_tries``).
+``CavMPC(fast=False)`` or ``CTX_CAV_FAST=0`` gives the plain IPOPT controller.
 
 **Fallbacks.** A solve whose status is not a success, or whose solution violates a constraint by
 more than ``1e-6``, is retried on the slack problem — the safety constraints softened to
@@ -339,20 +339,27 @@ class CavMPC:
     def _fast_tries(self, state: np.ndarray,
                     warm: bool) -> Iterator[tuple[str, np.ndarray | None, str]]:
         """``(solver key, prev or None for the warm start, status)`` of the SQP tries, in order:
-        with a warm start the compiled SQP, the compiled SQP on the augmented NLP, the ``ipqp``
-        SQP; then (the only tries of a cold step) the compiled SQP and the ``ipqp`` SQP from
-        each of :meth:`_cold_starts`' guesses, status ``"cold"``, or ``"restart"`` on a warm
-        step. A restart may take another local optimum than IPOPT's warm solve: on the 156
-        warm steps of 200 seeded runs that IPOPT solved, the compiled SQP's restarts solved
-        103, 29 with IPOPT's input and 71 of the other 74 at a lower MPC cost."""
-        if warm:
-            for key in ("fast", "aug", "nonconvex"):
-                yield key, None, key
+        with a warm start the compiled SQP and the compiled SQP on the augmented NLP; then the
+        compiled SQP from each of :meth:`_cold_starts`' guesses (status ``"cold"``, or
+        ``"restart"`` on a warm step); then, with a warm start, the ``ipqp`` SQP; last the
+        ``ipqp`` SQP from each guess. A restart may take another local optimum than IPOPT's
+        warm solve: on the 156 warm steps of 200 seeded runs that IPOPT solved after the three
+        warm-started tries failed, the compiled SQP's restarts solved 103, 29 with IPOPT's
+        input and 71 of the other 74 at a lower MPC cost. The restarts come before the warm
+        ``ipqp`` SQP because they cost 0.1–0.2 ms a try against its ~2 ms: the p99 of the MPC
+        step over those runs 2.24 -> 1.48 ms (40 of the 160 steps the ``ipqp`` SQP solved are
+        restarts then)."""
         status = "restart" if warm else "cold"
+        if warm:
+            for key in ("fast", "aug"):
+                yield key, None, key
         guesses = self._cold_starts(state)
-        for key in ("fast", "nonconvex"):
-            for guess in guesses:
-                yield key, guess, status
+        for guess in guesses:
+            yield "fast", guess, status
+        if warm:
+            yield "nonconvex", None, "nonconvex"
+        for guess in guesses:
+            yield "nonconvex", guess, status
 
     def _cold_starts(self, state: np.ndarray) -> list[np.ndarray]:
         """The cold SQP's initial guesses, in the layout of :func:`checked_step`'s ``prev``
