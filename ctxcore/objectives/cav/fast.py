@@ -2,20 +2,23 @@
 compiled to C.
 
 IPOPT costs ~1 ms per call before its first iteration (it rebuilds its algorithm objects and the
-MUMPS instance on every solve), more than the whole step budget of a paper-scale study. Warm
-steps therefore first try CasADi's ``sqpmethod`` (exact Hessian, ``daqp`` QPs) from the shifted
-previous primal–dual solution; it typically converges in 1–2 iterations. About 13 % of warm
-steps fail there because the Hessian of the Lagrangian is indefinite (``daqp`` needs a convex
-QP); those try the same compiled SQP on :func:`augmented_nlp` (the constraints active in the
-warm start penalized: same solution, positive definite Hessian; 87 % of them succeed), and the
-rest the SQP with ``ipqp`` QPs (:func:`nonconvex_step`). Each try is one call of
-:func:`checked_step`, which shifts the warm start, solves, and computes the answer's KKT error —
-stationarity of the Lagrangian, sign and complementarity of the multipliers, scaled like IPOPT's
-``tol`` (:func:`kkt_residual` is the same formula in numpy) — its largest constraint violation
-and the predicted trajectories, so Python converts one vector in and one out per step. An answer
-is accepted only at a KKT point within ``KKT_TOL`` that is feasible; anything else goes to the
-IPOPT path unchanged. So every accepted input is a KKT point of eq. (14) within ``KKT_TOL``;
-``bench/bench_cav.py`` compares the metrics of 200 seeded runs with the code before.
+MUMPS instance on every solve), more than the whole step budget of a paper-scale study. Warm steps
+therefore first try CasADi's ``sqpmethod`` (exact Hessian, ``daqp`` QPs) from the shifted previous
+primal–dual solution; it typically converges in 1–2 iterations. About 13 % of warm steps fail there
+because the Hessian of the Lagrangian is indefinite (``daqp`` needs a convex QP); those try the same
+compiled SQP on :func:`augmented_nlp` (the constraints active in the warm start penalized: same
+solution, positive definite Hessian; 87 % of them succeed), and the rest the SQP with ``ipqp`` QPs
+(:func:`nonconvex_step`); cold steps, and warm steps whose two compiled tries fail, also start the
+SQPs from a few fixed initial guesses (``CavMPC._cold_starts`` and ``CavMPC._fast_tries`` in
+``mpc.py``), which leaves IPOPT 0.2 % of the steps. Each try is one call of :func:`checked_step`,
+which shifts the warm start, solves, and computes the answer's KKT error — stationarity of the
+Lagrangian, sign and complementarity of the multipliers, scaled like IPOPT's ``tol``
+(:func:`kkt_residual` is the same formula in numpy) — its largest constraint violation and the
+predicted trajectories, so Python makes one call per try (through a function buffer bound to numpy
+arrays, ``CavMPC.__post_init__``: nothing converted). An answer is accepted only at a KKT point
+within ``KKT_TOL`` that is feasible; anything else goes to the IPOPT path unchanged. So every
+accepted input is a KKT point of eq. (14) within ``KKT_TOL``; ``bench/bench_cav.py`` compares the
+metrics of 200 seeded runs with the code before.
 
 **Compilation.** The SQP solver (with ``daqp``) is generated as C by CasADi, compiled with
 ``gcc -O2`` against CasADi's static ``daqp`` library into a shared object cached per user
