@@ -291,7 +291,7 @@ class CavMPC:
                     self._x, self._lam_x, self._lam_g = out[:n], out[n:2 * n], out[2 * n:3 * n]
                     p1, v1, p2, v2 = (out[3 * n + 2 + i * (h + 1):3 * n + 2 + (i + 1) * (h + 1)]
                                       for i in range(4))
-                    return MPCSolution(out[:h], out[h:n], p1, v1, p2, v2, key,
+                    return MPCSolution(out[:h].copy(), out[h:n].copy(), p1, v1, p2, v2, key,
                                        "hard", (time.perf_counter() - t0) * 1e3, 0)
         par = par.copy()  # IPOPT's argument: not the buffer the next step overwrites
         if warm:
