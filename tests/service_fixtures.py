@@ -27,6 +27,10 @@ REDIS_DB = 13  # dedicated to these tests; flushed by the fixture
 BROKER_URL = f"redis://{REDIS_HOST}:{REDIS_PORT}/{REDIS_DB}"
 ROOT = Path(__file__).resolve().parent.parent
 CTX = str(Path(sys.executable).with_name("ctx"))
+#: The import path of the fault tests' objectives (``MODULE:slow``, ``MODULE:gated``, ...).
+MODULE = "tests.reliability_objectives"
+if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
+    sys.path.insert(0, str(ROOT))
 
 TINY_SPEC = {
     "name": "tiny",
@@ -205,3 +209,13 @@ def wait_status(client, study_id: str, statuses: tuple[str, ...] = ("completed",
 
 
 assert shutil.which(CTX) or Path(CTX).exists(), f"the ctx script is not installed at {CTX}"
+
+
+def reference(spec: dict[str, Any]) -> Any:
+    """The undisturbed run of a fault test's spec: the same spec on the registered objective
+    ``synthetic.quadratic1d`` (which every objective of :data:`MODULE` wraps), in this
+    process."""
+    import ctxcore
+
+    return ctxcore.run_study(ctxcore.StudySpec.model_validate(
+        {**spec, "objective": {**spec["objective"], "name": "synthetic.quadratic1d"}}))

@@ -7,26 +7,19 @@ undisturbed run, and nothing is lost or stored twice."""
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import pytest
 from private_pg import PrivatePostgres
+from service_fixtures import MODULE, reference
 from sqlalchemy import func, select
 
-import ctxcore
 from ctxcore.spec import StudySpec
 from services.api.db import Database
 from services.api.main import start_runtime
 from services.api.models import EvaluationRow, RunRow
 from services.api.settings import Settings
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-MODULE = "tests.reliability_objectives"
 SPEC = {
     "name": "db-faults",
     "objective": {"name": f"{MODULE}:slow", "simulations": 2, "batch_size": 1},
@@ -86,8 +79,7 @@ def test_database_outage_mid_study_loses_nothing(down_seconds: float,
             db.dispose()
     finally:
         pg.close()
-    ref = ctxcore.run_study(StudySpec.model_validate(
-        {**SPEC, "objective": {**SPEC["objective"], "name": "synthetic.quadratic1d"}}))
+    ref = reference(SPEC)
     assert [e.value for e in evs] == [e.value for e in ref.evaluations]
     assert statuses == ["done"] * len(ref.evaluations)
     assert n_runs == n_keys == 2 * len(ref.evaluations)  # nothing lost, nothing twice

@@ -5,11 +5,10 @@ error never reaches a study's ``error`` with its SQL statement."""
 from __future__ import annotations
 
 import math
-import sys
 
 import pytest
 from fastapi.testclient import TestClient
-from service_fixtures import ROOT, db_url, pg_url, wait_status  # noqa: F401
+from service_fixtures import MODULE, db_url, pg_url, wait_status  # noqa: F401
 from sqlalchemy import select
 
 import ctxcore
@@ -21,10 +20,6 @@ from services.api.main import create_app
 from services.api.models import RunRow
 from services.api.settings import Settings
 
-if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
-    sys.path.insert(0, str(ROOT))
-
-MODULE = "tests.reliability_objectives"
 SPEC = {
     "name": "nan-metric",
     "objective": {"name": f"{MODULE}:nan_metric", "simulations": 2, "batch_size": 1},

@@ -6,23 +6,16 @@ and the test fails by its timeout; nothing here depends on timing to decide."""
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from service_fixtures import db_url, pg_url  # noqa: F401
+from service_fixtures import MODULE, db_url, pg_url, reference  # noqa: F401
 
-import ctxcore
 from ctxcore.spec import StudySpec
 from services.api.main import start_runtime
 from services.api.settings import Settings
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-MODULE = "tests.reliability_objectives"
 SPEC = {
     "name": "pauses",
     "objective": {"name": f"{MODULE}:slow", "simulations": 2, "batch_size": 1},
@@ -73,8 +66,7 @@ def test_pause_resume_pairs_inside_evaluations_cost_nothing(db_url: str,  # noqa
         evs = rt.service.all_evaluations(sid)
     finally:
         rt.close()
-    ref = ctxcore.run_study(StudySpec.model_validate(
-        {**SPEC, "objective": {**SPEC["objective"], "name": "synthetic.quadratic1d"}}))
+    ref = reference(SPEC)
     assert [e.value for e in evs] == [e.value for e in ref.evaluations]
     assert len(evs) == ref.spec.total_evaluations
     # every run ran once: a pause never dropped or repeated an evaluation's batches

@@ -19,7 +19,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -30,6 +29,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_fixtures import (  # noqa: F401
     CTX,
+    MODULE,
     REDIS_HOST,
     REDIS_PORT,
     ROOT,
@@ -37,6 +37,7 @@ from service_fixtures import (  # noqa: F401
     free_port,
     pg_url,
     process_group,
+    reference,
     require_service,
     start_process,
     wait_serving,
@@ -52,11 +53,7 @@ from services.api.main import create_app
 from services.api.models import BatchRow, EvaluationRow, RunRow, StudyRow
 from services.api.settings import Settings
 
-if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
-    sys.path.insert(0, str(ROOT))
-
 REDIS_DB = 9  # this file's Redis database (12, 13 belong to other tests and benchmarks)
-MODULE = "tests.reliability_objectives"
 ENV = {"PYTHONPATH": str(ROOT), "CTX_TORCH_THREADS": "1"}
 
 SPEC = {
@@ -68,12 +65,6 @@ SPEC = {
     "inner": {"iterations": 2, "initial": 2},
     "seed": 5,
 }
-
-
-def reference(spec: dict) -> ctxcore.StudyResult:
-    """The undisturbed run: the same spec on the registered objective, in this process."""
-    return ctxcore.run_study(ctxcore.StudySpec.model_validate(
-        {**spec, "objective": {**spec["objective"], "name": "synthetic.quadratic1d"}}))
 
 
 def assert_same_evaluations(evs: list[dict], ref: ctxcore.StudyResult) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import json
-import sys
 import threading
 import time
 from pathlib import Path
@@ -13,7 +12,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from matplotlib import image as mpimg
-from service_fixtures import ROOT, TINY_SPEC, db_url, pg_url, wait_status  # noqa: F401
+from service_fixtures import TINY_SPEC, db_url, pg_url, wait_status  # noqa: F401
 
 from ctxcore.policy import Policy
 from ctxcore.spec import StudySpec
@@ -23,8 +22,6 @@ from services.api.settings import Settings
 from services.api.store import Store
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-if str(ROOT) not in sys.path:  # the import-path objectives live in tests/
-    sys.path.insert(0, str(ROOT))
 
 
 @pytest.fixture
