@@ -65,18 +65,25 @@ class ResultSink(Protocol[K_contra]):
         """An attempt of the job failed for ``reason`` (it may be resubmitted)."""
 
 
-class MemorySink(Generic[K]):
-    """A :class:`ResultSink` that keeps outcomes in a dict and counts attempts itself."""
+class CountingSink(Generic[K]):
+    """The attempt count of a sink that does not persist it (it starts at 1 in each process)."""
 
     def __init__(self) -> None:
-        self.outcomes: dict[K, BatchOutcome] = {}
         self.attempts: dict[K, int] = {}
-        self.failures: list[tuple[K, int, str]] = []
 
     def dispatched(self, key: K, counted: bool) -> int:
         n = self.attempts.get(key, 0) + (1 if counted else 0)
         self.attempts[key] = max(1, n)
         return self.attempts[key]
+
+
+class MemorySink(CountingSink[K]):
+    """A :class:`ResultSink` that keeps outcomes in a dict and counts attempts itself."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.outcomes: dict[K, BatchOutcome] = {}
+        self.failures: list[tuple[K, int, str]] = []
 
     def stored(self, key: K, outcome: BatchOutcome) -> None:
         self.outcomes.setdefault(key, outcome)

@@ -177,9 +177,11 @@ def evaluate(inputs: Inputs, *, runs: int, out: Path, workers: int | None, seed:
                   f"controllers: {', '.join(c.name for c in rows)}")
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # read by the spawned workers: tiny matrices per run
-    settings = Settings(broker_url=broker_url or None,
-                        workers=(workers if workers is not None else os.cpu_count() or 1)
-                        if not broker_url else (workers or 4))
+    if broker_url:  # the workers are elsewhere: how many batches to keep in flight
+        parallelism = workers or 4
+    else:
+        parallelism = (os.cpu_count() or 1) if workers is None else workers
+    settings = Settings(broker_url=broker_url or None, workers=parallelism)
     executor = build_executor(settings)
     if broker_url:
         console.print(f"sending runs to Celery workers on {broker_url} (task {TASK_NAME})")

@@ -28,6 +28,10 @@ HEARTBEAT_TTL = 15
 NODE_TTL = 24 * 3600
 
 
+def shared_key(key: str) -> str:
+    return SHARED_PREFIX + key
+
+
 def alive_key(node: str) -> str:
     return ALIVE_PREFIX + node
 

@@ -30,7 +30,7 @@ from ctxcore.executors import (
 )
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.api.settings import Settings
-from services.keys import HEARTBEAT_TTL, SHARED_PREFIX, SHARED_TTL, alive_key, node_key
+from services.keys import HEARTBEAT_TTL, SHARED_TTL, alive_key, node_key, shared_key
 
 log = logging.getLogger("ctx.executors")
 
@@ -153,7 +153,7 @@ class CeleryExecutor(Executor):
     def share(self, payload: Any) -> str:
         key, text = shared.encode(payload)
         try:
-            self.backend.client.set(SHARED_PREFIX + key, text, ex=SHARED_TTL)
+            self.backend.client.set(shared_key(key), text, ex=SHARED_TTL)
         except Exception as exc:
             if _is_connection_error(exc):
                 raise ExecutorUnavailable(f"result backend unreachable: {exc}") from None

@@ -13,13 +13,13 @@ from ctxcore.executors import Batch, Run, run_batch
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.api.limits import objective_refusal
 from services.api.settings import Settings
-from services.keys import SHARED_PREFIX
+from services.keys import shared_key
 from services.worker.celery_app import app
 
 
 def _load_shared(key: str) -> str | bytes | None:
     """A payload the client shared (``CeleryExecutor.share``), from the result backend."""
-    return app.backend.client.get(SHARED_PREFIX + key)  # type: ignore[no-any-return]
+    return app.backend.client.get(shared_key(key))  # type: ignore[no-any-return]
 
 
 shared.add_loader(_load_shared)

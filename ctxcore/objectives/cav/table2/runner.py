@@ -37,7 +37,7 @@ from ctxcore.objectives.cav.table2.records import (
 )
 from ctxcore.objectives.cav.table2.scenarios import Scenario
 from ctxcore.objectives.registry import ObjectiveHandle, register
-from ctxcore.runner import BatchRunner, Job, RunFailed
+from ctxcore.runner import BatchRunner, CountingSink, Job, RunFailed
 
 META_FILE = "meta.json"
 #: The registered name of one Table II run (imported by ``ctxcore.objectives.cav``).
@@ -96,18 +96,14 @@ class Table2Progress:
     skipped: int
 
 
-class _JsonlSink:
+class _JsonlSink(CountingSink[tuple[str, tuple[int, ...]]]):
     """The batch runner's sink: each run's record appended to ``runs.jsonl`` (flushed and
-    fsynced) and kept by ``(controller, index)``; attempts are counted here."""
+    fsynced) and kept by ``(controller, index)``; attempts are counted in memory."""
 
     def __init__(self, fh: Any, records: dict[tuple[str, int], dict[str, Any]],
                  on_stored: Callable[[int], None]) -> None:
+        super().__init__()
         self.fh, self.records, self.on_stored = fh, records, on_stored
-        self.attempts: dict[tuple[str, tuple[int, ...]], int] = {}
-
-    def dispatched(self, key: tuple[str, tuple[int, ...]], counted: bool) -> int:
-        self.attempts[key] = max(1, self.attempts.get(key, 0) + int(counted))
-        return self.attempts[key]
 
     def stored(self, key: tuple[str, tuple[int, ...]], outcome: BatchOutcome) -> None:
         name, indices = key
