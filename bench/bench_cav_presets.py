@@ -58,6 +58,10 @@ def spec_file(preset: str, seed: int, args: argparse.Namespace, out: Path) -> Pa
     d["objective"]["batch_size"] = max(1, args.simulations // 2)
     d["outer"].update(iterations=args.outer, initial=min(5, args.outer))
     d["inner"].update(iterations=args.inner, initial=5)
+    if preset == "constrained" and args.constraint:
+        d["objective"]["constraints"] = args.constraint
+    if preset == "constrained" and args.delta is not None:
+        d["inner"]["delta"] = args.delta
     path = out / f"{preset}-s{seed}.yaml"
     path.write_text(yaml.safe_dump(d, sort_keys=False))
     return path
@@ -82,6 +86,11 @@ def main() -> None:
     ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "cav-presets")
     ap.add_argument("--result", default="cav_presets", help="bench/results/NAME.json")
+    ap.add_argument("--constraint", action="append", default=None,
+                    help="replace the constrained preset's constraints (repeatable), "
+                         "e.g. 'min_distance >= 0.5'")
+    ap.add_argument("--delta", type=float, default=None,
+                    help="replace the constrained preset's inner.delta")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -92,7 +101,8 @@ def main() -> None:
             secs = run([*CTX, "run", str(spec), "--out", str(study),
                         "--workers", str(args.workers)])
             ev = args.out / f"{preset}-s{seed}-eval"
-            controllers = "adaptive1" if rows else "adaptive1,fixed_safety,fixed_time"
+            controllers = ("adaptive1,adaptive1_true" if rows
+                           else "adaptive1,adaptive1_true,fixed_safety,fixed_time")
             run([*CTX, "evaluate", "--policy", str(study / "policy.json"), "--runs",
                  str(args.scenarios), "--seed", str(args.scenario_seed), "--workers",
                  str(args.workers), "--out", str(ev), "--controllers", controllers,
@@ -102,14 +112,15 @@ def main() -> None:
             for c in table["controllers"]:
                 unsafe = c["runs"] - c["safe"]
                 lo, hi = wilson(unsafe, c["runs"])
+                learned = c["controller"].startswith("adaptive1")
                 rows.append({
-                    "preset": preset if c["controller"] == "adaptive1" else "-",
-                    "study_seed": seed if c["controller"] == "adaptive1" else None,
+                    "preset": preset if learned else "-",
+                    "study_seed": seed if learned else None,
                     "controller": c["controller"], "runs": c["runs"], "safe": c["safe"],
                     "unsafe_rate": unsafe / c["runs"], "unsafe_wilson95": [lo, hi],
                     "travel_time": c["travel_time"], "mean_accel": c["mean_accel"],
                     "not_exited": c.get("not_exited"),
-                    "study_seconds": secs if c["controller"] == "adaptive1" else None,
+                    "study_seconds": secs if learned else None,
                     "study_evaluations": summary["progress"]["evaluations"],
                     "scenario_hash": table["scenario_hash"],
                     "objective_spec": yaml.safe_load(spec.read_text())["objective"],
