@@ -62,6 +62,13 @@ def spec_file(preset: str, seed: int, args: argparse.Namespace, out: Path) -> Pa
         d["objective"]["constraints"] = args.constraint
     if preset == "constrained" and args.delta is not None:
         d["inner"]["delta"] = args.delta
+    for item in args.set if preset == "constrained" else []:
+        key, _, value = item.partition("=")
+        *path, last = key.split(".")
+        node = d
+        for part in path:
+            node = node.setdefault(part, {})
+        node[last] = yaml.safe_load(value)
     path = out / f"{preset}-s{seed}.yaml"
     path.write_text(yaml.safe_dump(d, sort_keys=False))
     return path
@@ -89,6 +96,12 @@ def main() -> None:
     ap.add_argument("--constraint", action="append", default=None,
                     help="replace the constrained preset's constraints (repeatable), "
                          "e.g. 'min_distance >= 0.5'")
+    ap.add_argument("--no-fixed", action="store_true",
+                    help="evaluate the learned policy only (the fixed designs do not depend on "
+                         "the study: evaluate them once per scenario list)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=YAML",
+                    help="set a field of the constrained preset, e.g. "
+                         "'objective.outcomes.min_distance={aggregate: quantile, level: 0.001}'")
     ap.add_argument("--delta", type=float, default=None,
                     help="replace the constrained preset's inner.delta")
     args = ap.parse_args()
@@ -101,7 +114,7 @@ def main() -> None:
             secs = run([*CTX, "run", str(spec), "--out", str(study),
                         "--workers", str(args.workers)])
             ev = args.out / f"{preset}-s{seed}-eval"
-            controllers = ("adaptive1,adaptive1_true" if rows
+            controllers = ("adaptive1,adaptive1_true" if rows or args.no_fixed
                            else "adaptive1,adaptive1_true,fixed_safety,fixed_time")
             run([*CTX, "evaluate", "--policy", str(study / "policy.json"), "--runs",
                  str(args.scenarios), "--seed", str(args.scenario_seed), "--workers",

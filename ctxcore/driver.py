@@ -127,7 +127,8 @@ class StudyDriver:
             c.metric: ConstraintModel(
                 Surrogate(self.variables, self.contexts, kernel=sg.kernel,
                           max_points=sg.max_points, replacement=sg.replacement,
-                          noise=sg.noise if outcomes[c.metric].aggregate in ("mean", "rate")
+                          noise=sg.noise if outcomes[c.metric].aggregate in ("mean", "rate",
+                                                                           "quantile")
                           else "learned"),
                 c.op, bound(c, outcomes[c.metric]))
             for c in spec.objective.parsed_constraints}

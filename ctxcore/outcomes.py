@@ -3,8 +3,8 @@
 An evaluation's runs are summarized once (:func:`ctxcore.executors.summarize_runs`: mean, min,
 max and sd of every metric, in seed order); an outcome is read from that summary, so a study
 restored from SQL sees exactly the numbers the uninterrupted one saw. Each outcome is aggregated
-(``mean``, ``rate`` of a 0/1 indicator smoothed to ``(k + ½) / (n + 1)``, or the ``min`` or
-``max`` run) and transformed
+(``mean``, ``rate`` of a 0/1 indicator smoothed to ``(k + ½) / (n + 1)``, the ``min`` or
+``max`` run, or a normal ``quantile`` ``mean + Φ⁻¹(level)·sd``) and transformed
 (``none``, ``log``, ``logit``) before its GP sees it; the variance of the aggregate goes through
 the transform to first order (the delta method) for ``surrogate.noise: known``.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from statistics import NormalDist
 
 from ctxcore.errors import StudyStateError
 from ctxcore.spec import Constraint, OutcomeSpec
@@ -59,6 +60,19 @@ def outcome(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: 
         var: float | None = agg * (1.0 - agg) / n_runs
     elif spec.aggregate in ("min", "max"):  # the worst or best run; its variance is unknown
         agg, var = float(stats[spec.aggregate]), None
+    elif spec.aggregate == "quantile":
+        sd = stats.get("sd")
+        if sd is None or n_runs < 2:
+            raise StudyStateError(f"outcome {name!r}: a quantile needs the sd of at least two "
+                                  "runs; raise objective.simulations")
+        zq = NormalDist().inv_cdf(float(spec.level))  # type: ignore[arg-type]
+        # sd / c4(n) is unbiased for σ (the sample sd is biased low: optimistic in the tail)
+        c4 = math.sqrt(2.0 / (n_runs - 1)) * math.exp(
+            math.lgamma(n_runs / 2.0) - math.lgamma((n_runs - 1) / 2.0))
+        sigma = float(sd) / c4
+        agg = mean + zq * sigma
+        # normal theory: Var(mean) = σ²/n, Var(sd) ≈ σ²/(2(n − 1)), independent
+        var = sigma ** 2 * (1.0 / n_runs + zq * zq / (2.0 * (n_runs - 1)))
     else:
         agg = mean
         sd = stats.get("sd")

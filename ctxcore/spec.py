@@ -42,10 +42,33 @@ class OutcomeSpec(_Model):
     continuous margin that a GP models far better than a rate of rare events). The GP models
     the transformed aggregate: ``none``, ``log`` (positive metrics spanning orders of
     magnitude) or ``logit`` (rates).
+
+    ``aggregate: quantile`` with ``level: p`` estimates the metric's ``p``-quantile over
+    fresh runs under a normal model, ``mean + Φ⁻¹(p)·sd`` — a chance constraint
+    ``quantile ≥ r`` bounds ``P(metric < r)`` by ``p`` (e.g. ``p = 0.001`` for a collision
+    rate of 1e-3), where the worst of ``n`` runs only bounds a fresh run's chance of being
+    worse by ``1/(n + 1)`` whatever the margin. It can be negative, so its transform is
+    ``none``.
     """
 
     transform: Literal["none", "log", "logit"] = "none"
-    aggregate: Literal["mean", "rate", "min", "max"] = "mean"
+    aggregate: Literal["mean", "rate", "min", "max", "quantile"] = "mean"
+    #: the quantile's level ``p`` with ``aggregate: quantile`` (and only then)
+    level: Annotated[float, Field(gt=0.0, lt=1.0)] | None = None
+
+    @model_validator(mode="after")
+    def _level_with_quantile(self) -> OutcomeSpec:
+        if self.aggregate == "quantile":
+            if self.level is None:
+                raise ValueError("aggregate 'quantile' needs a level in (0, 1), e.g. "
+                                 "level: 0.001 for the 0.1 % quantile")
+            if self.transform != "none":
+                raise ValueError(f"aggregate 'quantile' takes transform 'none' (a normal "
+                                 f"quantile can be negative), not {self.transform!r}")
+        elif self.level is not None:
+            raise ValueError(f"level is only read with aggregate 'quantile' (aggregate is "
+                             f"{self.aggregate!r}); remove it or set aggregate: quantile")
+        return self
 
 
 _CONSTRAINT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=)\s*([-+0-9.eE]+)\s*$")
@@ -101,6 +124,11 @@ class ObjectiveSpec(_Model):
         if self.target != "value" and self.target not in self.outcomes:
             raise ValueError(f"target {self.target!r} is not among outcomes "
                              f"{sorted(self.outcomes)} (or 'value')")
+        for name, o in self.outcomes.items():
+            if o.aggregate == "quantile" and self.simulations < 2:
+                raise ValueError(f"outcomes.{name}: a quantile is estimated from the sd of the "
+                                 f"runs; set objective.simulations >= 2 (it is "
+                                 f"{self.simulations})")
         for i, text in enumerate(self.constraints):
             try:
                 c = Constraint.parse(text)
@@ -272,8 +300,9 @@ class StudySpec(_Model):
         obj = self.objective
         if self.surrogate.noise == "known" and obj.target != "value" and \
                 obj.outcomes[obj.target].aggregate in ("min", "max"):
-            raise ValueError("surrogate.noise 'known' needs the target's aggregate to be 'mean' "
-                             "or 'rate' (the variance of a min or max over runs is not known)")
+            raise ValueError("surrogate.noise 'known' needs the target's aggregate to be 'mean', "
+                             "'rate' or 'quantile' (the variance of a min or max over runs is "
+                             "not known)")
         if self.surrogate.noise == "known" and self.objective.simulations < 2:
             raise ValueError("surrogate.noise 'known' estimates each evaluation's noise from "
                              "its runs: it needs objective.simulations >= 2 (or use 'learned')")

@@ -485,6 +485,54 @@ def test_constrained_recommendation_is_feasible_with_probability_1_minus_delta()
     assert target.best_evaluated_mean(0, [far], delta=0.05)[0] == pytest.approx(2.0)
 
 
+def test_quantile_aggregate_matches_normal_theory_and_bounds_the_tail():
+    """The normal quantile ``mean + Φ⁻¹(p)·sd`` and its delta-method variance, against
+    scipy's quantile and a Monte Carlo of the estimator over 20,000 evaluations of 20 runs."""
+    from scipy import stats
+
+    from ctxcore.outcomes import outcome
+    from ctxcore.spec import OutcomeSpec
+
+    rng = np.random.default_rng(5)
+    spec = OutcomeSpec(aggregate="quantile", level=0.001)
+    mu, sigma, n = 1.2, 0.3, 20
+    c4 = math.sqrt(2 / (n - 1)) * math.gamma(n / 2) / math.gamma((n - 1) / 2)
+    x = rng.normal(mu, sigma, n)
+    y, var = outcome(summarize_runs([{"d": float(v)} for v in x]), "d", spec, n)
+    assert y == pytest.approx(x.mean() + stats.norm.ppf(0.001) * x.std(ddof=1) / c4, rel=1e-12)
+    draws = rng.normal(mu, sigma, (20000, n))
+    est = draws.mean(1) + stats.norm.ppf(0.001) * draws.std(1, ddof=1) / c4
+    # unbiased for the true 0.1 % quantile (the plain sample sd would be 0.012 too high)
+    assert est.mean() == pytest.approx(stats.norm.ppf(0.001, mu, sigma), abs=0.004)
+    assert var == pytest.approx(x.var(ddof=1) / c4 ** 2 / sigma ** 2 * est.var(), rel=0.1)
+    with pytest.raises(StudyStateError, match="at least two runs"):
+        outcome(summarize_runs([{"d": 1.0}]), "d", spec, 1)
+
+
+@pytest.mark.parametrize("outcome_spec, simulations, match", [
+    ({"aggregate": "quantile"}, 20, "needs a level"),
+    ({"aggregate": "quantile", "level": 0.01, "transform": "log"}, 20, "transform 'none'"),
+    ({"aggregate": "min", "level": 0.01}, 20, "only read with aggregate 'quantile'"),
+    ({"aggregate": "quantile", "level": 1.5}, 20, "level"),
+    ({"aggregate": "quantile", "level": 0.01}, 1, "simulations >= 2"),
+])
+def test_bad_quantile_outcomes_name_the_field(outcome_spec, simulations, match):
+    d = constrained_spec().model_dump(mode="json")
+    d["objective"].update(simulations=simulations, batch_size=1,
+                          outcomes={"g": outcome_spec})
+    with pytest.raises(SpecError, match=match) as err:
+        StudySpec.parse(d)
+    assert "objective" in str(err.value)
+
+
+def test_quantile_constraint_uses_known_noise():
+    d = constrained_spec().model_dump(mode="json")
+    d["surrogate"]["noise"] = "known"
+    d["objective"]["outcomes"] = {"g": {"aggregate": "quantile", "level": 0.05}}
+    driver = StudyDriver(StudySpec.model_validate(d))
+    assert driver.constraints["g"].surrogate.noise == "known"
+
+
 def constrained_spec(**inner) -> StudySpec:
     return StudySpec.model_validate({
         "name": "c", "objective": {"name": "tests.reliability_objectives:constrained",
