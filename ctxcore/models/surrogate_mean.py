@@ -76,11 +76,20 @@ class SurrogateMean:
         d = np.sqrt((((self._T - tu) / self._ls_t) ** 2).sum(-1))
         return self._alpha * kernel_values(self.kernel, d)
 
-    def value(self, zu: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """``μ_o`` at unit-cube ``z`` rows ``(n, d_z)`` for θ-weights ``w``."""
+    def kernel_z(self, zu: np.ndarray) -> np.ndarray:
+        """``κ_z(z, z_i)`` ``(n, N)`` at unit-cube ``z`` rows ``(n, d_z)``: independent of θ, so
+        a fixed design's matrix is computed once (:class:`MeanArgmax`)."""
         diff = (np.atleast_2d(zu)[:, None, :] - self._Z[None]) / self._ls_z
         d = np.sqrt((diff * diff).sum(-1))
-        return self._y_mean + self._y_std * (self._c + kernel_values(self.kernel, d) @ w)
+        return kernel_values(self.kernel, d)
+
+    def value_from_kernel(self, kz: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``μ_o`` at the rows of a :meth:`kernel_z` matrix for θ-weights ``w``."""
+        return self._y_mean + self._y_std * (self._c + kz @ w)
+
+    def value(self, zu: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``μ_o`` at unit-cube ``z`` rows ``(n, d_z)`` for θ-weights ``w``."""
+        return self.value_from_kernel(self.kernel_z(zu), w)
 
     def value_grad(self, zu: np.ndarray, w: np.ndarray) -> tuple[float, np.ndarray]:
         """``μ_o`` and ``∂μ_o/∂z_unit`` at one unit-cube ``z``."""
@@ -97,8 +106,9 @@ class MeanArgmax:
     ``μ_o`` is evaluated in closed form (:class:`SurrogateMean`). Rule:
 
     1. the first call of a run solves globally: ``μ_o`` on a dense design of ``z`` (a 41 × 41
-       grid of the unit square when ``d_z ≤ 2``, else 2048 Sobol points) in one vectorized
-       call, then L-BFGS-B (analytic gradient) from the best 3 design points;
+       grid of the unit square when ``d_z ≤ 2``, else 2048 Sobol points) by one
+       matrix-vector product (the design's ``κ_z`` matrix does not depend on θ and is built
+       once), then L-BFGS-B (analytic gradient) from the best 3 design points;
     2. a later call whose ``θ̂`` is within ``tol`` (max-norm, log10 units; default 1e-3) of the
        ``θ̂`` of the last solve returns the last ``z``. The IRL estimate of the simulated HDV is
        exact once its window is informative; after that it moves by < 1e-3 (floating-point
@@ -128,6 +138,9 @@ class MeanArgmax:
 
             self._design = qmc.Sobol(dz, scramble=True, seed=derive(seed, "a2-design")).random(
                 2048)
+        # κ_z of the design does not depend on θ: one (n_design, N) matrix, so a solve scores
+        # the design by one matrix-vector product instead of rebuilding the distances
+        self._design_k = self.mean.kernel_z(self._design)
         self.reset()
 
     def reset(self) -> None:
@@ -144,7 +157,7 @@ class MeanArgmax:
         from scipy.optimize import minimize
 
         w = self.mean.weights(theta)
-        scores = self.mean.value(self._design, w)
+        scores = self.mean.value_from_kernel(self._design_k, w)
         if warm is None:
             order = np.argsort(-scores)[:3]
             starts = [self._design[i] for i in order]
