@@ -102,6 +102,10 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=YAML",
                     help="set a field of the constrained preset, e.g. "
                          "'objective.outcomes.min_distance={aggregate: quantile, level: 0.001}'")
+    ap.add_argument("--controllers", default=None,
+                    help="ctx evaluate's --controllers for every study (default: the learned "
+                         "policy with the estimator and fed the true θ, plus the fixed designs "
+                         "for the first study unless --no-fixed)")
     ap.add_argument("--delta", type=float, default=None,
                     help="replace the constrained preset's inner.delta")
     args = ap.parse_args()
@@ -114,8 +118,9 @@ def main() -> None:
             secs = run([*CTX, "run", str(spec), "--out", str(study),
                         "--workers", str(args.workers)])
             ev = args.out / f"{preset}-s{seed}-eval"
-            controllers = ("adaptive1,adaptive1_true" if rows or args.no_fixed
-                           else "adaptive1,adaptive1_true,fixed_safety,fixed_time")
+            controllers = args.controllers or (
+                "adaptive1,adaptive1_true" if rows or args.no_fixed
+                else "adaptive1,adaptive1_true,fixed_safety,fixed_time")
             run([*CTX, "evaluate", "--policy", str(study / "policy.json"), "--runs",
                  str(args.scenarios), "--seed", str(args.scenario_seed), "--workers",
                  str(args.workers), "--out", str(ev), "--controllers", controllers,
