@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from statistics import NormalDist
 
 from ctxcore.errors import StudyStateError
-from ctxcore.spec import Constraint, OutcomeSpec
+from ctxcore.spec import Constraint, OutcomeSpec, StudySpec
 
 #: Aggregates are clipped into ``[TINY, 1 - TINY]`` for ``logit`` and above ``TINY`` for ``log``.
 TINY = 1e-9
@@ -48,6 +48,37 @@ def outcome(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: 
     Raises:
         StudyStateError: the runs did not report the metric.
     """
+    agg, var = _aggregate(summary, name, spec, n_runs)
+    y = transform(spec.transform, agg)
+    return y, None if var is None else var * _slope(spec.transform, agg) ** 2
+
+
+def score(spec: StudySpec, value: float | None,
+          summary: Mapping[str, Mapping[str, float]] | None, n_runs: int) -> float | None:
+    """What an evaluation scored in the study's own terms, for "best so far": its ``value``
+    when the study optimizes ``value``; else its target's aggregate (untransformed) when every
+    constraint holds on the evaluation's own aggregates, and ``None`` (not a candidate) when
+    one fails, when the evaluation failed or when its runs lack a metric."""
+    obj = spec.objective
+    if value is None:
+        return None
+    if obj.target == "value" and not obj.constraints:
+        return value
+    try:
+        for c in obj.parsed_constraints:
+            agg = _aggregate(summary, c.metric, obj.outcomes[c.metric], n_runs)[0]
+            if not (agg <= c.bound if c.op == "<=" else agg >= c.bound):
+                return None
+        if obj.target == "value":
+            return value
+        return _aggregate(summary, obj.target, obj.outcomes[obj.target], n_runs)[0]
+    except StudyStateError:
+        return None
+
+
+def _aggregate(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: OutcomeSpec,
+               n_runs: int) -> tuple[float, float | None]:
+    """``(aggregate, its variance or None)`` of metric ``name``, untransformed."""
     if summary is None or name not in summary:
         have = sorted(summary or {})
         raise StudyStateError(f"the objective's runs report no metric {name!r} (they report "
@@ -77,8 +108,7 @@ def outcome(summary: Mapping[str, Mapping[str, float]] | None, name: str, spec: 
         agg = mean
         sd = stats.get("sd")
         var = None if sd is None or n_runs < 2 else float(sd) ** 2 / n_runs
-    y = transform(spec.transform, agg)
-    return y, None if var is None else var * _slope(spec.transform, agg) ** 2
+    return agg, var
 
 
 def bound(constraint: Constraint, spec: OutcomeSpec) -> float:

@@ -23,6 +23,7 @@ from ctxcore.executors import (
 )
 from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.registry import ObjectiveHandle
+from ctxcore.outcomes import score
 from ctxcore.policy import Policy
 from ctxcore.runner import BatchRunner, Job, MemorySink, RunFailed
 from ctxcore.spec import StudySpec
@@ -67,7 +68,10 @@ class StudyResult:
 
     @property
     def best(self) -> Evaluation | None:
-        return self.spec.best(self.evaluations)
+        """The best evaluation in the study's own terms (:func:`ctxcore.outcomes.score`: the
+        best feasible target of a constrained study)."""
+        return self.spec.best(self.evaluations, key=lambda e: score(
+            self.spec, e.value, summarize_runs(e.runs) if e.runs else None, len(e.runs)))
 
 
 ProgressFn = Callable[[StudyDriver, Evaluation], None]

@@ -359,9 +359,13 @@ def test_constrained_study_through_the_service_equals_in_process(db_url):  # noq
     """The orchestrator tells the runs' summary; the constrained study it drives, and the one
     restored from SQL, equal an in-process run, and every z* is feasible."""
     sp = constrained_spec()
-    served, obs, checkpoint, _ = through_service(db_url, sp.model_dump(mode="json"))
+    served, obs, checkpoint, study = through_service(db_url, sp.model_dump(mode="json"))
     expected = run_study(sp)
     assert served["weights"] == expected.policy.artifact["weights"]
+    # "best so far" is the best feasible value (g <= 0.3), not the best value
+    feasible = [e.value for e in expected.evaluations if e.runs and
+                max(r["g"] for r in e.runs) <= 0.3]
+    assert study["best_value"] == expected.best.value == min(feasible)
     assert StudyDriver.restore(sp, obs, checkpoint).policy.to_json() == \
         expected.policy.to_json()
     assert all(z <= 0.3 + 1e-9 for z in np.array(served["solutions"]["variables"]).ravel())
@@ -531,6 +535,36 @@ def test_quantile_constraint_uses_known_noise():
     d["objective"]["outcomes"] = {"g": {"aggregate": "quantile", "level": 0.05}}
     driver = StudyDriver(StudySpec.model_validate(d))
     assert driver.constraints["g"].surrogate.noise == "known"
+
+
+def test_score_is_the_feasible_target_and_drives_best_so_far():
+    """``score``: the value for an unconstrained study; the target's aggregate when every
+    constraint holds on the evaluation's own aggregates, else None (hand-made summaries)."""
+    from types import SimpleNamespace
+
+    from ctxcore.outcomes import score
+
+    d = constrained_spec().model_dump(mode="json")
+    d["objective"].update(simulations=4, batch_size=2, target="t",
+                          outcomes={"t": {"transform": "log"}, "g": {"aggregate": "max"}},
+                          constraints=["g <= 0.3"])
+    sp = StudySpec.model_validate(d)
+
+    def summary(t: list[float], g: list[float]) -> dict:
+        return summarize_runs([{"value": 0.0, "t": a, "g": b} for a, b in zip(t, g, strict=True)])
+
+    fast_unsafe = summary([1.0, 1.0, 2.0, 2.0], [0.1, 0.2, 0.5, 0.1])   # t 1.5, max g 0.5
+    slow_safe = summary([3.0, 3.0, 3.0, 3.0], [0.1, 0.2, 0.3, 0.0])     # t 3.0, max g 0.3
+    assert score(sp, 0.0, fast_unsafe, 4) is None
+    assert score(sp, 0.0, slow_safe, 4) == pytest.approx(3.0)  # untransformed mean, not log
+    assert score(sp, None, slow_safe, 4) is None
+    no_g = summarize_runs([{"value": 0.0, "t": 1.0}] * 4)  # the runs lack the metric
+    assert score(sp, 0.0, no_g, 4) is None
+    evals = [SimpleNamespace(value=0.0, s=fast_unsafe), SimpleNamespace(value=0.0, s=slow_safe)]
+    assert sp.best(evals, key=lambda e: score(sp, e.value, e.s, 4)) is evals[1]
+    plain = constrained_spec().model_copy(update={"objective": constrained_spec().objective
+                                                  .model_copy(update={"constraints": []})})
+    assert score(plain, 0.7, None, 4) == 0.7
 
 
 def constrained_spec(**inner) -> StudySpec:

@@ -42,6 +42,7 @@ from ctxcore.executors import (
     value_variance,
 )
 from ctxcore.objectives.registry import ObjectiveHandle
+from ctxcore.outcomes import score
 from ctxcore.policy import Policy
 from ctxcore.runner import BatchRunner, Job, RunFailed
 from ctxcore.spec import StudySpec
@@ -272,8 +273,8 @@ class StudyRunner(threading.Thread):
 
     @staticmethod
     def _best(spec: StudySpec, driver: StudyDriver) -> float | None:
-        best = spec.best(driver.history)
-        return None if best is None else best.value
+        scores = [score(spec, o.value, o.metrics, len(o.request.seeds)) for o in driver.history]
+        return spec.best(scores, key=lambda v: v)
 
     # -- one evaluation --------------------------------------------------------------------
     def _evaluate(self, spec: StudySpec, driver: StudyDriver, objective: ObjectiveHandle,
@@ -306,7 +307,7 @@ class StudyRunner(threading.Thread):
         value = None if error is not None else aggregate(runs)
         metrics = summarize_runs(runs) if runs and error is None else None
         told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
-        best = spec.best([best, value], key=lambda v: v)
+        best = spec.best([best, score(spec, value, metrics, len(runs))], key=lambda v: v)
         solution = policy = None
         if told.solution is not None:
             solution = (told.solution.outer, list(told.solution.theta), list(told.solution.z))

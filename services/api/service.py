@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from concurrent import futures
 
 from ctxcore.errors import SpecError
+from ctxcore.outcomes import score
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
 from ctxcore.rest import named, policy_answers
@@ -177,7 +178,9 @@ class StudyService:
     def summary(self, study_id: str) -> schemas.StudySummary:
         """Status, progress, the best evaluation by the spec's sense, solutions and duration."""
         st = self.get(study_id)
-        best = StudySpec.model_validate(st.spec).best(self.all_evaluations(study_id))
+        spec = StudySpec.model_validate(st.spec)
+        best = spec.best(self.all_evaluations(study_id),
+                         key=lambda e: score(spec, e.value, e.metrics, e.runs))
         seconds = ((st.finished_at - st.started_at).total_seconds()
                    if st.finished_at and st.started_at else None)
         return schemas.StudySummary(
