@@ -1,13 +1,19 @@
 # The CAV example (DESIGN.md §3) with safety as a constraint instead of a 1e4 collision penalty
 # folded into one scalar J: the study minimizes the mean travel time (its own GP, log scale)
-# subject to every run of the evaluation keeping the cars at least 0.25 m apart (the smallest
-# min_distance over the runs, its own GP; the safety radius is 0.2 m), with z* the evaluated
-# weights of best posterior travel time that are feasible with probability >= 1 - delta.
-# examples/paper.yaml keeps the paper's exact scalar-J setting.
-# A rate constraint ("safe >= 0.95", aggregate: rate) is offered too, but with 10-20 runs per
-# evaluation an all-safe evaluation's smoothed rate barely clears such a bound and its logit
-# carries a binomial variance of ~2: measured on a small study, its z* were 1.3-5.4x (median
-# 2.5x) slower than the fastest all-safe design of their context (bench/results/cav_presets_rate.json).
+# subject to every run of the evaluation keeping the cars at least 0.8 m apart (the smallest
+# min_distance over the runs, its own GP; a run is unsafe below the safety radius 0.2 m), with
+# z* the evaluated weights of best posterior travel time that are feasible with probability
+# >= 1 - delta. examples/paper.yaml keeps the paper's exact scalar-J setting.
+# The margin was chosen on a validation list of 1,000 scenarios (seed 7, disjoint from the
+# 10,000-scenario test list of seed 0), study seed 0, outer 10 x inner 10, 20 runs: the
+# smallest margin whose adaptive #1 had no unsafe run there (docs/results.md, "The constrained
+# CAV preset"): 0.5 m (10 runs) 1.7 % unsafe, 0.6 m 1.8 %, 0.7 m 0.2 %, 0.8 m 0 of 1,000.
+# The worst of n runs keeping a margin only bounds a fresh run's chance of doing worse by
+# 1/(n + 1), so the margin, not the n runs, carries the safety of the unseen tail.
+# Other forms offered: a rate ("safe >= 0.95", aggregate: rate; too coarse at 20 runs) and a
+# normal quantile (aggregate: quantile, level: 0.001; 1.8 % unsafe on the validation list: the
+# closest approach is far from normal, with a point mass at the radius where the MPC's
+# constraint is active).
 name: cav-constrained
 objective:
   name: cav_intersection
@@ -19,7 +25,7 @@ objective:
     travel_time: {transform: log}
     min_distance: {transform: log, aggregate: min}
   target: travel_time
-  constraints: ["min_distance >= 0.25"]
+  constraints: ["min_distance >= 0.8"]
 sense: minimize
 contexts:
   - {name: log10_w21, low: -2, high: 2}
