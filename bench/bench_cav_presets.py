@@ -138,7 +138,8 @@ def main() -> None:
                     "unsafe_rate": unsafe / c["runs"], "unsafe_wilson95": [lo, hi],
                     "travel_time": c["travel_time"], "mean_accel": c["mean_accel"],
                     "not_exited": c.get("not_exited"),
-                    "study_seconds": secs if learned else None,
+                    # the study's own duration (a resumed study's command takes seconds)
+                    "study_seconds": (summary.get("seconds") or secs) if learned else None,
                     "study_evaluations": summary["progress"]["evaluations"],
                     "scenario_hash": table["scenario_hash"],
                     "objective_spec": yaml.safe_load(spec.read_text())["objective"],

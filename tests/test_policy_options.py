@@ -323,6 +323,9 @@ def through_service(url: str, body: dict) -> tuple[dict, list[Observation], dict
         study = wait_status(c, sid, timeout=240)
         assert study["status"] == "completed", study
         served = c.get(f"/studies/{sid}/policy").json()
+        summary = c.get(f"/studies/{sid}/summary")
+        assert summary.status_code == 200, summary.text
+        study["summary_best"] = summary.json()["best"]
     db = Database(url)
     try:
         obs, checkpoint = Store(db).told_observations(sid)
@@ -366,6 +369,9 @@ def test_constrained_study_through_the_service_equals_in_process(db_url):  # noq
     feasible = [e.value for e in expected.evaluations if e.runs and
                 max(r["g"] for r in e.runs) <= 0.3]
     assert study["best_value"] == expected.best.value == min(feasible)
+    best = study["summary_best"]  # the summary's best evaluation is that one
+    assert (best["outer"], best["inner"], best["value"]) == \
+        (expected.best.outer, expected.best.inner, expected.best.value)
     assert StudyDriver.restore(sp, obs, checkpoint).policy.to_json() == \
         expected.policy.to_json()
     assert all(z <= 0.3 + 1e-9 for z in np.array(served["solutions"]["variables"]).ravel())

@@ -179,8 +179,9 @@ class StudyService:
         """Status, progress, the best evaluation by the spec's sense, solutions and duration."""
         st = self.get(study_id)
         spec = StudySpec.model_validate(st.spec)
-        best = spec.best(self.all_evaluations(study_id),
-                         key=lambda e: score(spec, e.value, e.metrics, e.runs))
+        best = spec.best(self.all_evaluations(study_id), key=lambda e: score(
+            spec, e.value, {k: m.model_dump(exclude_none=True) for k, m in e.metrics.items()}
+            if e.metrics else None, e.runs))
         seconds = ((st.finished_at - st.started_at).total_seconds()
                    if st.finished_at and st.started_at else None)
         return schemas.StudySummary(
