@@ -15,6 +15,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from ctxcore.errors import CtxError
 from ctxcore.plots import policy_png
 from ctxcore.policy import Policy
 from ctxcore.progress import follow
@@ -53,7 +54,7 @@ class EmbeddedRun:
         rows, _ = store.list_studies(limit=10, offset=0)
         wanted = self.spec.model_dump(mode="json")
         for row in rows:
-            if row.spec != wanted:
+            if self._normalized(row.spec) != wanted:
                 raise RunConflict(f"{self.out} holds study {row.name!r} with another spec; "
                                   "use another --out")
             if row.status in ("failed", "cancelled"):
@@ -67,6 +68,15 @@ class EmbeddedRun:
                 self.runtime.orchestrator.drive(row.id)
             return row.id
         return service.create(self.spec).id
+
+    @staticmethod
+    def _normalized(stored: dict) -> dict:
+        """A stored spec as this version dumps it: a study stored before a field with a
+        default was added (e.g. ``objective.outcomes.*.level``) is still the same study."""
+        try:
+            return StudySpec.model_validate(stored).model_dump(mode="json")
+        except (ValueError, CtxError):  # not valid today: only an identical dump matches
+            return stored
 
     def run(self) -> int:
         """Show progress until the study ends; write the outputs. Returns the exit code."""

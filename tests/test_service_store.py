@@ -163,6 +163,17 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     assert (summary["best"]["outer"], summary["best"]["inner"]) == best[:2]
     assert summary["best"]["value"] == pytest.approx(best[2], abs=0)
     assert (out / "policy.png").read_bytes().startswith(b"\x89PNG")
+    # a study stored by an older version, before a field with a default existed, is the same
+    # study; a spec that differs is refused with the reason
+    with sqlite3.connect(db) as conn:
+        stored = json.loads(conn.execute("select spec from studies").fetchone()[0])
+        del stored["inner"]["confirm"]
+        conn.execute("update studies set spec = ?", (json.dumps(stored),))
+    again = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    assert again.returncode == 0, again.stdout + again.stderr
+    spec_path.write_text(yaml.safe_dump({**spec, "seed": 99}))
+    other = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    assert other.returncode == 2 and "with another spec" in " ".join(other.stderr.split())
 
 
 def _evaluations_done(db) -> int:
