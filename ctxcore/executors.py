@@ -229,6 +229,21 @@ def _init_pool_worker(shared_dir: str, started: Any = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     shared.add_loader(shared.DirectoryStore(shared_dir))
     _START_QUEUE = started
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="ctx-parent-watch",
+                     daemon=True).start()
+
+
+#: How often a pool worker checks that the process that started it is alive (seconds).
+PARENT_POLL = 1.0
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this pool worker when its parent is gone (killed, or ended without closing the
+    pool): it is then reparented, and a worker left behind would keep its CPU and memory.
+    Polled by hand: the stdlib has no portable parent-death signal (``prctl`` is Linux-only)."""
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL)
+    os._exit(1)
 
 
 class ProcessPoolExecutor(Executor):

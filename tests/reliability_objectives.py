@@ -91,3 +91,8 @@ def nan_metric(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
     value = _BASE(z, theta, seed)["value"]
     return {"value": value, "extra": float("nan") if z[0] > FAIL_ABOVE else float(z[0]),
             "blowup": float("inf"), "fine": 2.0 * float(z[0])}
+
+
+def whoami(z: np.ndarray, theta: np.ndarray, seed: int) -> dict[str, float]:
+    """The pid of the process that ran the run (pool-lifetime tests)."""
+    return {"value": float(os.getpid())}

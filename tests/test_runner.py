@@ -206,3 +206,51 @@ def test_shared_payloads_reach_the_pool_processes_by_key():
         assert [r["value"] for r in out.runs] == [5.0, 10.0]
     with pytest.raises(ObjectiveError, match="shared payload 0000 not found"):
         shared.load("0000")
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or a zombie nobody has reaped yet (it holds no CPU or memory)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.timeout(120)
+def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+    """A killed ``ctx evaluate`` or ``ctx run`` (SIGKILL: no shutdown runs) leaves no pool
+    process behind: each worker sees its parent gone within PARENT_POLL and exits."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from ctxcore.executors import PARENT_POLL
+
+    root = Path(__file__).resolve().parent.parent
+    script = (
+        "import sys, time\n"
+        "from ctxcore.executors import Batch, ProcessPoolExecutor\n"
+        "from reliability_objectives import whoami\n"
+        "pool = ProcessPoolExecutor(2)\n"
+        "futs = [pool.submit(Batch.repeat(whoami, (0.0,), (0.0,), [i])) for i in range(8)]\n"
+        "pids = {int(r['value']) for f in futs for r in f.result().runs}\n"
+        "print(' '.join(map(str, sorted(pids))), flush=True)\n"
+        "time.sleep(600)\n")
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{root / 'tests'}"}
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, env=env,
+                            cwd=tmp_path, text=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert pids and proc.pid not in pids and all(not _gone(p) for p in pids)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10 * PARENT_POLL + 10
+        while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert all(_gone(p) for p in pids), [p for p in pids if not _gone(p)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
