@@ -332,3 +332,50 @@ def test_policy_error_1d_mean_and_errors():
         policy_error(Flat(), plain)
     with pytest.raises(ObjectiveError, match="optimum"):
         policy_error(Flat(), objectives.get("operator:add"))  # an import-path objective
+
+
+# -- synthetic.latency ----------------------------------------------------------------------------
+def ref_latency(z, t):
+    """The latency objective's formula written out again."""
+    return (z[0] - (0.5 + 0.3 * np.sin(3 * t[0]))) ** 2 + (z[1] - t[0] * t[1] / 2) ** 2
+
+
+def test_latency_values_optimum_and_determinism():
+    f = objectives.get("synthetic.latency", latency=0.0, noise_sd=0.2)
+    obj = f.objective()
+    assert obj.latency == 0.0 and obj.noise_sd == 0.2
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        z, t = rng.uniform(-1, 2, 2), rng.uniform(0, 2, 2)
+        assert obj.noiseless(z, t) == pytest.approx(ref_latency(z, t), abs=1e-12)
+        assert obj(z, t, 5) == f(z, t, 5)  # deterministic per seed
+        assert obj(z, t, 5)["value"] != obj(z, t, 6)["value"]
+    # the exact optimum is the minimum of a fine grid (the target lies inside the box)
+    g = np.linspace(-1, 2, 601)
+    zz = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    for t in ([0.3, 1.7], [2.0, 2.0], [1.1, 0.0]):
+        best = zz[np.argmin(ref_latency(zz.T, t))]
+        assert np.allclose(obj.optimum(t), best, atol=0.005 + 1e-9)
+        assert float(obj.noiseless(obj.optimum(t), t)) == pytest.approx(0.0, abs=1e-12)
+        worst = max(ref_latency(c, t) for c in ([-1, -1], [-1, 2], [2, -1], [2, 2]))
+        assert float(obj.worst(t)) == pytest.approx(worst)
+    assert objectives.get("synthetic.latency").objective().latency == 0.3  # the default
+
+
+def test_latency_waits():
+    obj = objectives.get("synthetic.latency", latency=0.05).objective()
+    t0 = time.perf_counter()
+    for seed in range(4):
+        obj([0.0, 0.0], [1.0, 1.0], seed)
+    assert time.perf_counter() - t0 >= 4 * 0.05  # a lower bound: sleep never returns early
+
+
+@pytest.mark.parametrize("params, field", [({"latency": -0.1}, "latency"),
+                                           ({"latency": 61}, "latency"),
+                                           ({"latency": float("inf")}, "latency")])
+def test_latency_bad_params(params, field):
+    with pytest.raises(SpecError, match=field):
+        objectives.get("synthetic.latency", **params)
+    from ctxcore.objectives.synthetic import make_latency
+    with pytest.raises(SpecError, match=field):
+        make_latency(**params)

@@ -18,6 +18,7 @@ synthetic.nonsmooth_ref  2     2     (w1 |z|^2 + w2 |z-t|^2) / (w1 + w2), noise 
 synthetic.discontinuous  2     2     z1^3 + t1 z1^2 + z2^3 + t2 z2^2 + 10 z1 z2
 synthetic.context4       2     4     (z1-(2t1+3t2))^2 + (z2-(4t3-t4))^2 + (z1-z2)^2
 synthetic.quadratic1d    1     1     (z - (0.5 + 0.3 sin 3t))^2
+synthetic.latency        2     2     (z1-(0.5+0.3 sin 3t1))^2 + (z2-t1 t2/2)^2, waits ``latency`` s
 ======================== ===== ===== ==========================================================
 
 (``s`` is the logistic sigmoid; ``synthetic.nonsmooth_ref`` is registered as
@@ -30,6 +31,7 @@ maximum over a box sits at a vertex, and the KKT candidates hold every local max
 
 from __future__ import annotations
 
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Annotated, ClassVar
@@ -44,6 +46,7 @@ from ctxcore.space import Box
 __all__ = [
     "Context4",
     "Discontinuous",
+    "Latency",
     "NoiseParams",
     "Nonsmooth",
     "NonsmoothReference",
@@ -366,6 +369,53 @@ class Quadratic1D(SyntheticObjective):
         return self.variables.clip(self._target(t)[:, None])
 
 
+class Latency(SyntheticObjective):
+    """``(z1 - (0.5 + 0.3 sin 3t1))^2 + (z2 - t1 t2 / 2)^2`` on ``z in [-1, 2]^2``, ``t in
+    [0, 2]^2``, and every run first waits ``latency`` seconds (``time.sleep``): a stand-in for a
+    remote simulator, latency-bound rather than CPU-bound, so that scaling over many workers can
+    be measured on a machine with few cores. Separable and convex: the clipped target is the
+    exact optimum. The value is deterministic per seed (the wait changes nothing but time).
+    """
+
+    name = "synthetic.latency"
+    variables = Box.from_bounds([(-1.0, 2.0), (-1.0, 2.0)], names=["z1", "z2"])
+    contexts = Box.from_bounds([(0.0, 2.0), (0.0, 2.0)], names=["t1", "t2"])
+
+    def __init__(self, noise_sd: float = 0.1, latency: float = 0.3) -> None:
+        super().__init__(noise_sd)
+        try:
+            self.latency = float(LatencyParams(noise_sd=noise_sd, latency=latency).latency)
+        except ValidationError as exc:
+            raise SpecError(validation_message(exc, "objective.params")) from None
+
+    @staticmethod
+    def _target(t: np.ndarray) -> np.ndarray:
+        return np.stack([0.5 + 0.3 * np.sin(3.0 * t[..., 0]), 0.5 * t[..., 0] * t[..., 1]],
+                        axis=-1)
+
+    def _f(self, z: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.sum((z - self._target(t)) ** 2, axis=-1)
+
+    def _optimum(self, t: np.ndarray) -> np.ndarray:
+        return self.variables.clip(self._target(t))  # separable: clipping is exact
+
+    def __call__(self, z: np.ndarray | Sequence[float], theta: np.ndarray | Sequence[float],
+                 seed: int) -> dict[str, float]:
+        """One noisy run after a wait of ``latency`` seconds (see :class:`SyntheticObjective`)."""
+        if self.latency > 0:
+            time.sleep(self.latency)
+        return super().__call__(z, theta, seed)
+
+    def __repr__(self) -> str:
+        return f"Latency(noise_sd={self.noise_sd:g}, latency={self.latency:g})"
+
+
+class LatencyParams(NoiseParams):
+    """:class:`NoiseParams` plus the wait of every run, in seconds (at most a minute)."""
+
+    latency: Annotated[float, Field(ge=0.0, le=60.0, allow_inf_nan=False)] = 0.3
+
+
 _DESC = "Synthetic minimization benchmark with a known optimum: "
 
 
@@ -414,3 +464,10 @@ def make_context4(noise_sd: float = 0.1) -> Context4:
 def make_quadratic1d(noise_sd: float = 0.1) -> Quadratic1D:
     """Build :class:`Quadratic1D` with observation noise sd ``noise_sd``."""
     return Quadratic1D(noise_sd)
+
+
+@register("synthetic.latency", params_model=LatencyParams,
+          description=_DESC + "2-D quadratic, 2 ctx; each run waits `latency` s (scaling tests)")
+def make_latency(noise_sd: float = 0.1, latency: float = 0.3) -> Latency:
+    """Build :class:`Latency`: noise sd ``noise_sd``, a wait of ``latency`` seconds a run."""
+    return Latency(noise_sd, latency)
