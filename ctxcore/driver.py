@@ -99,6 +99,40 @@ class TellResult:
     solution: Solution | None = None
     policy_version: int | None = None
     checkpoint: dict[str, Any] = field(default_factory=dict)
+    #: every inner loop this tell finished (a batch may finish several; ``solution`` is the
+    #: last of them)
+    solutions: tuple[Solution, ...] = ()
+    #: False while a batch still has requests to tell (nothing was refitted)
+    batch_complete: bool = True
+
+
+def batch_schedule(spec: StudySpec) -> list[list[tuple[int, int]]]:
+    """The ``(outer, inner)`` positions of every batch of a study, in the order they are asked.
+
+    Up to ``parallel.contexts`` inner loops run at once (rolling: a finished one frees its slot
+    for the next context at the next batch), each contributing up to ``parallel.inner_batch``
+    consecutive steps to a batch. Depends on the spec only, never on values or timing; with
+    the defaults every batch is one request: the sequential study.
+    """
+    P, q, J = spec.parallel.contexts, spec.parallel.inner_batch, spec.outer.iterations
+    active: list[int] = []
+    asked: dict[int, int] = {}
+    next_j = 0
+    out: list[list[tuple[int, int]]] = []
+    while active or next_j < J:
+        while len(active) < P and next_j < J:
+            active.append(next_j)
+            asked[next_j] = 0
+            next_j += 1
+        batch = []
+        for j in active:
+            k0 = asked[j]
+            n = min(q, spec.inner_total(j) - k0)
+            batch.extend((j, k) for k in range(k0, k0 + n))
+            asked[j] = k0 + n
+        out.append(batch)
+        active = [j for j in active if asked[j] < spec.inner_total(j)]
+    return out
 
 
 class StudyDriver:
@@ -153,6 +187,20 @@ class StudyDriver:
         if spec.objective.seeds == "common":
             self._common_seeds = tuple(derive(seed, "sim", r)
                                        for r in range(spec.objective.simulations))
+        #: several pending requests (``parallel``); the sequential path below is untouched
+        self.batched = spec.parallel.batched
+        if self.batched:
+            # contexts started before any inner loop finished continue the Sobol sequence
+            self._sobol_ctx = sobol(self.contexts.dim,
+                                    max(spec.outer.initial, spec.parallel.contexts),
+                                    derive(seed, "sobol-context"))
+            self._schedule = batch_schedule(spec)
+            self._batch_index = 0
+            self._batch: list[Request] | None = None
+            self._told: dict[tuple[int, int], tuple[Any, ...]] = {}
+            self._thetas: dict[int, np.ndarray] = {}  # running inner loops' contexts
+            self._counts: dict[int, int] = {}  # told values applied per running inner loop
+            self._restored: dict[int, Solution] | None = None
 
     # -- progress --------------------------------------------------------------------------
     def inner_total(self, outer: int) -> int:
@@ -161,11 +209,21 @@ class StudyDriver:
 
     @property
     def done(self) -> bool:
+        if self.batched:
+            return self._batch_index >= len(self._schedule)
         return self._outer >= self.spec.outer.iterations
 
     @property
     def position(self) -> tuple[int, int]:
-        """``(outer, inner)`` of the next request."""
+        """``(outer, inner)`` of the next request (batched: the first not told yet)."""
+        if self.batched:
+            if self.done:
+                return self.spec.outer.iterations, 0
+            if self._batch is not None:
+                for r in self._batch:
+                    if (r.outer, r.inner) not in self._told:
+                        return r.outer, r.inner
+            return self._schedule[self._batch_index][0]
         return self._outer, self._inner
 
     @property
@@ -175,12 +233,38 @@ class StudyDriver:
     # -- ask -------------------------------------------------------------------------------
     @_holding_torch_state
     def ask(self) -> Request | None:
-        """The next request, or ``None`` when the study is complete. Idempotent until told."""
+        """The next request, or ``None`` when the study is complete. Idempotent until told.
+
+        With ``parallel`` settings: the first request of the current batch not told yet."""
         if self.done:
             return None
+        if self.batched:
+            return next((r for r in self.ask_batch()
+                         if (r.outer, r.inner) not in self._told), None)
         if self._pending is None:
             self._pending = self._make_request()
         return self._pending
+
+    @_holding_torch_state
+    def ask_batch(self) -> list[Request]:
+        """Every request of the current batch (told ones included), ``[]`` when the study is
+        complete. Idempotent until the whole batch is told, in any order; nothing is refitted
+        before that. Sequential specs: ``[ask()]``."""
+        if not self.batched:
+            req = self.ask()
+            return [] if req is None else [req]
+        if self.done:
+            return []
+        if self._batch is None:
+            self._batch = self._make_batch(self._schedule[self._batch_index])
+        return list(self._batch)
+
+    @property
+    def untold(self) -> list[Request]:
+        """The requests of the current batch not told yet (``[]`` before ``ask_batch``)."""
+        if not self.batched:
+            return [] if self._pending is None else [self._pending]
+        return [r for r in self._batch or [] if (r.outer, r.inner) not in self._told]
 
     def _seeds(self, j: int, k: int) -> tuple[int, ...]:
         if self.spec.objective.seeds == "common":
@@ -215,16 +299,77 @@ class StudyDriver:
         return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), self._seeds(j, k),
                        kind)
 
-    def _confirm_candidate(self, j: int) -> np.ndarray:
+    def _make_batch(self, pairs: list[tuple[int, int]]) -> list[Request]:
+        """The requests at ``pairs`` (one batch of :func:`batch_schedule`), chosen greedily in
+        order: each new context with the running ones pending, each acquisition with every
+        point chosen before it in the batch pending (all contexts share GP_o)."""
+        for j in sorted({j for j, k in pairs if k == 0}):
+            running = [self._thetas[i] for i in sorted(self._thetas)]
+            self._thetas[j] = self._batch_context(j, running)
+            self._counts[j] = 0
+        inner = self.spec.inner
+        constraints = list(self.constraints.values())
+        pending: list[tuple[np.ndarray, np.ndarray]] = []
+        chosen_confirms: dict[int, list[np.ndarray]] = {}
+        sobol_i = self._sobol_used
+        out = []
+        for j, k in pairs:
+            theta = self._thetas[j]
+            n0 = inner.initial if j == 0 else 0
+            seeds = self._seeds(j, k)
+            if k >= n0 + inner.iterations and self.surrogate.n > 0:
+                z = self._confirm_candidate(j, theta, chosen_confirms.setdefault(j, []))
+                chosen_confirms[j].append(self.variables.to_unit(z))
+                seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
+                              for r in range(self.spec.objective.simulations))
+                kind = "confirm"
+            elif k < n0 or self.surrogate.n == 0:
+                z = self.variables.from_unit(self._sobol_z[sobol_i % len(self._sobol_z)])
+                sobol_i += 1
+                kind = "sobol"
+            else:
+                seed = derive(self.spec.seed, "ucb", j, k)
+                if inner.acquisition == "qlognei":
+                    z = self.surrogate.nei_argmax(theta, seed=seed, constraints=constraints,
+                                                  pending=pending)
+                else:
+                    model = self.surrogate.believing(pending) if pending else self.surrogate
+                    z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
+                kind = inner.acquisition
+            pending.append((np.asarray(z, float), theta))
+            out.append(Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds,
+                               kind))
+        return out
+
+    def _batch_context(self, j: int, running: list[np.ndarray]) -> np.ndarray:
+        """Context ``j`` chosen with the ``running`` contexts' solutions pending (kriging
+        believer: fantasized at GP_s's mean); Sobol before any inner loop has finished."""
+        outer = self.spec.outer
+        if j < outer.initial or self.solution_model.n == 0:
+            return self.contexts.from_unit(self._sobol_ctx[j])
+        if outer.sampling in ("logdet", "trace", "ipv"):
+            model = self.solution_model.believing(running) if running else self.solution_model
+            return model.next_context(outer.sampling, seed=derive(self.spec.seed, "outer", j))
+        if outer.sampling == "random":
+            rng = np.random.default_rng(derive(self.spec.seed, "random-context", j))
+            return self.contexts.from_unit(rng.random(self.contexts.dim))
+        if outer.sampling == "grid":
+            return self._grid_context(running)
+        raise StudyStateError(f"outer.sampling {outer.sampling!r} does not run in parallel")
+
+    def _confirm_candidate(self, j: int, theta: np.ndarray | None = None,
+                           also: list[np.ndarray] | None = None) -> np.ndarray:
         """The evaluated z of context ``j`` that ranks best (posterior mean, feasible first)
-        among those not confirmed yet; the best one again once every point is confirmed."""
+        among those not confirmed yet (nor in ``also``, unit rows chosen in this batch); the
+        best one again once every point is confirmed."""
         confirmed = [self.variables.to_unit(o.request.z) for o in self.history
-                     if o.request.outer == j and o.request.kind == "confirm"]
+                     if o.request.outer == j and o.request.kind == "confirm"] + list(also or [])
+        theta = self._theta if theta is None else theta
         ranked = self.surrogate.rank_evaluated(j, list(self.constraints.values()),
                                                self.spec.inner.delta)
         if not ranked:  # every evaluation of this context failed: the posterior-mean argmax
-            return self.surrogate.mean_argmax(self._theta, seed=derive(self.spec.seed,
-                                                                       "confirm-argmax", j))
+            return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed,
+                                                                 "confirm-argmax", j))
         for z in ranked:  # the same point up to rounding through the unit cube
             u = self.variables.to_unit(z)
             if not any(np.allclose(u, c, rtol=0.0, atol=1e-9) for c in confirmed):
@@ -284,13 +429,15 @@ class StudyDriver:
             gaps[lo:lo + m] = ucb.reshape(m, n_z).max(axis=1) - mean[m * n_z:]
         return thetas[int(np.argmax(gaps))]
 
-    def _grid_context(self) -> np.ndarray:
-        """The point of a regular grid farthest from every context sampled so far (maximin)."""
+    def _grid_context(self, running: list[np.ndarray] | None = None) -> np.ndarray:
+        """The point of a regular grid farthest from every context sampled so far (maximin),
+        the ``running`` ones included."""
         d = self.contexts.dim
         levels = max(2, math.ceil(self.spec.outer.iterations ** (1.0 / d)))
         axis = np.linspace(0.0, 1.0, levels)
         grid = np.array(list(itertools.product(axis, repeat=d)))
-        seen = np.array([self.contexts.to_unit(s.theta) for s in self.solutions])
+        seen = np.array([self.contexts.to_unit(s.theta) for s in self.solutions] +
+                        [self.contexts.to_unit(t) for t in running or []])
         if len(seen) == 0:
             return self.contexts.from_unit(grid[0])
         dist = np.sqrt(((grid[:, None, :] - seen[None]) ** 2).sum(-1)).min(1)
@@ -305,18 +452,18 @@ class StudyDriver:
         variance of a mean over runs; required with ``surrogate.noise: known``) and the runs'
         summary ``metrics`` (required when ``objective.outcomes`` are modelled). Refits every
         GP of the inner loop; at the end of an inner loop computes ``z*``, refits ``GP_s`` and
-        publishes a new policy."""
+        publishes a new policy.
+
+        With ``parallel`` settings any request of the current batch may be told, in any
+        order; the data are applied in the batch's order and every model refitted once, when
+        the last of the batch is told (``TellResult.batch_complete``)."""
+        if self.batched:
+            return self._tell_batched(request, value, variance, metrics)
         if self._pending is None or request != self._pending:
             raise StudyStateError(
                 f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
                 f"awaits {self._describe_pending()}")
-        if value is not None and not math.isfinite(value):
-            raise StudyStateError(f"value {value} is not finite; tell None for a failed evaluation")
-        if value is not None and self.spec.surrogate.noise == "known" and (
-                variance is None or not math.isfinite(variance) or variance < 0):
-            raise StudyStateError(
-                f"surrogate.noise is 'known' but the variance told is {variance}; tell the "
-                "variance of the value's mean over its runs (ctxcore.executors.value_variance)")
+        self._check_value(value, variance)
         self._record(request, value, variance, metrics)
         if value is not None:
             self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
@@ -330,6 +477,107 @@ class StudyDriver:
         return TellResult(solution=solution,
                           policy_version=self.policy_version if solution else None,
                           checkpoint=self.checkpoint())
+
+    def _check_value(self, value: float | None, variance: float | None) -> None:
+        if value is not None and not math.isfinite(value):
+            raise StudyStateError(f"value {value} is not finite; tell None for a failed evaluation")
+        if value is not None and self.spec.surrogate.noise == "known" and (
+                variance is None or not math.isfinite(variance) or variance < 0):
+            raise StudyStateError(
+                f"surrogate.noise is 'known' but the variance told is {variance}; tell the "
+                "variance of the value's mean over its runs (ctxcore.executors.value_variance)")
+
+    def _targets(self, request: Request, value: float | None, variance: float | None,
+                 metrics: dict[str, Any] | None) -> Any:
+        """The modelled outcomes of a told value (raises on a missing metric, changing
+        nothing)."""
+        if value is None:
+            return None
+        obj = self.spec.objective
+        n = len(request.seeds)
+        target = (value, variance) if obj.target == "value" else \
+            outcome(metrics, obj.target, obj.outcomes[obj.target], n)
+        others = [outcome(metrics, name, obj.outcomes[name], n) for name in self.constraints]
+        return target, others
+
+    def _tell_batched(self, request: Request, value: float | None, variance: float | None,
+                      metrics: dict[str, Any] | None) -> TellResult:
+        key = (request.outer, request.inner)
+        asked = {(r.outer, r.inner): r for r in self._batch or []}
+        if asked.get(key) != request:
+            awaits = ", ".join(f"({r.outer}, {r.inner})" for r in self.untold) or \
+                ("nothing (it is complete)" if self.done else "no tell (call ask_batch first)")
+            raise StudyStateError(
+                f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
+                f"awaits {awaits}")
+        if key in self._told:
+            raise StudyStateError(
+                f"request (outer {request.outer}, inner {request.inner}) was already told")
+        self._check_value(value, variance)
+        targets = self._targets(request, value, variance, metrics)
+        self._told[key] = (value, variance, metrics, targets)
+        self.history.append(Observation(request, value, variance,
+                                        metrics if self.constraints or
+                                        self.spec.objective.target != "value" else None))
+        if len(self._told) < len(asked):
+            return TellResult(checkpoint=self.checkpoint(), batch_complete=False)
+        return self._complete_batch()
+
+    def _complete_batch(self) -> TellResult:
+        """Apply a fully told batch in its order, refit GP_o (and the outcomes' GPs) once,
+        finish the inner loops it completes and refit GP_s once."""
+        assert self._batch is not None
+        known = self.spec.surrogate.noise == "known"
+        last_told = None
+        for req in self._batch:
+            value, _, _, targets = self._told[(req.outer, req.inner)]
+            if req.kind == "sobol":
+                self._sobol_used += 1
+            self._counts[req.outer] += 1
+            if value is None:
+                continue
+            last_told = req
+            target, others = targets
+            z, theta = np.array(req.z), np.array(req.theta)
+            self.surrogate.add(z, theta, self.spec.sign * target[0], req.outer,
+                               yvar=target[1] if known else None)
+            for (y, var), c in zip(others, self.constraints.values(), strict=True):
+                c.surrogate.add(z, theta, y, req.outer,
+                                yvar=var if c.surrogate.noise == "known" else None)
+        if last_told is not None and self._fitting:
+            self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", last_told.outer,
+                                      last_told.inner))
+            for name, c in self.constraints.items():
+                c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", last_told.outer,
+                                       last_told.inner))
+        finished = [j for j in sorted(self._thetas) if self._counts[j] >= self.inner_total(j)]
+        new: list[Solution] = []
+        for j in finished:
+            theta = self._thetas[j]
+            if self._restored is not None:
+                sol = self._restored[j]
+            else:
+                z_star = self._solve_inner(j, theta)
+                z_var = None
+                if self.spec.solution_model.noise == "argmax_spread":
+                    z_var = tuple(map(float, self.surrogate.argmax_spread(
+                        theta, j, seed=derive(self.spec.seed, "z-star-spread", j))))
+                sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)), z_var)
+            new.append(sol)
+        for sol in new:
+            self.solutions.append(sol)
+            self.solution_model.add(np.array(sol.theta), np.array(sol.z),
+                                    None if sol.z_var is None else np.array(sol.z_var))
+            del self._thetas[sol.outer], self._counts[sol.outer]
+        if new and self._fitting:
+            self.solution_model.fit(derive(self.spec.seed, "fit-solution", new[-1].outer))
+            self._publish()
+        self._batch_index += 1
+        self._batch = None
+        self._told = {}
+        return TellResult(solution=new[-1] if new else None,
+                          policy_version=self.policy_version if new else None,
+                          checkpoint=self.checkpoint(), solutions=tuple(new))
 
     def _describe_pending(self) -> str:
         if self._pending is None:
@@ -428,6 +676,8 @@ class StudyDriver:
         what the driver would have asked, else :class:`StudyStateError`.
         """
         driver = cls(spec, study_id=study_id)
+        if driver.batched:
+            return driver._restore_batched(observations, checkpoint)
         if checkpoint is None:
             for obs in observations:
                 driver._check_matches(driver.ask(), obs.request)
@@ -462,6 +712,69 @@ class StudyDriver:
         if driver.solutions:
             driver._publish()
         return driver
+
+    def _restore_batched(self, observations: list[Observation],
+                         checkpoint: dict[str, Any] | None) -> StudyDriver:
+        """:meth:`restore` with ``parallel`` settings: observations of one batch in any order,
+        the last batch possibly told in part (its other requests are asked again, the same)."""
+        def tell_in_batch(obs: Observation) -> None:
+            batch = {(r.outer, r.inner): r for r in self.ask_batch()}
+            req = obs.request
+            asked = batch.get((req.outer, req.inner))
+            if asked is None:
+                raise StudyStateError(
+                    f"observation (outer {req.outer}, inner {req.inner}) is not in the batch the "
+                    f"study asks ({', '.join(f'({j}, {k})' for j, k in batch) or 'none'})")
+            self._check_matches(asked, req)
+            self.tell(asked, obs.value, obs.variance, obs.metrics)
+
+        if checkpoint is None:
+            for obs in observations:
+                tell_in_batch(obs)
+            return self
+        if checkpoint.get("format") != CHECKPOINT_FORMAT or \
+                checkpoint.get("n_told") != len(observations):
+            raise StudyStateError(
+                f"checkpoint is for {checkpoint.get('n_told')} told values, got "
+                f"{len(observations)}; restore without a checkpoint to replay every fit")
+        by_key = {(o.request.outer, o.request.inner): o for o in observations}
+        if len(by_key) != len(observations):
+            raise StudyStateError("two observations of one (outer, inner) position")
+        self._restored = {
+            s["outer"]: Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]),
+                                 None if s.get("z_var") is None else tuple(s["z_var"]))
+            for s in checkpoint["solutions"]}
+        self._fitting = False
+        used: set[tuple[int, int]] = set()
+        while not self.done:  # whole batches: from the observations, nothing fitted or asked
+            pairs = self._schedule[self._batch_index]
+            if not all(p in by_key for p in pairs):
+                break
+            for j, k in pairs:
+                if k == 0:
+                    self._thetas[j] = np.array(by_key[(j, k)].request.theta)
+                    self._counts[j] = 0
+            self._batch = [by_key[p].request for p in pairs]
+            for p in pairs:
+                o = by_key[p]
+                self._tell_batched(o.request, o.value, o.variance, o.metrics)
+                used.add(p)
+        self._fitting = True
+        self._restored = None
+        self.surrogate.load(checkpoint["surrogate"])
+        for name, c in self.constraints.items():
+            c.surrogate.load(checkpoint["outcomes"][name])
+        self.solution_model.load(checkpoint["solution_model"])
+        if self.solutions:
+            self._publish()
+        # the history in the stored order; the rest belongs to the batch asked now
+        mine = {(o.request.outer, o.request.inner): o for o in self.history}
+        self.history = [mine[k] for o in observations
+                        if (k := (o.request.outer, o.request.inner)) in used]
+        for obs in observations:
+            if (obs.request.outer, obs.request.inner) not in used:
+                tell_in_batch(obs)
+        return self
 
     def _check_matches(self, asked: Request | None, told: Request) -> None:
         if asked is None:

@@ -25,6 +25,9 @@ MAX_OUTER_ITERATIONS = 500
 MAX_INNER_ITERATIONS = 500
 MAX_SIMULATIONS = 100_000
 MAX_SURROGATE_POINTS = 5_000
+#: Upper limits of ``parallel``: inner loops run at once, points per inner step.
+MAX_PARALLEL_CONTEXTS = 64
+MAX_INNER_BATCH = 32
 
 T = TypeVar("T")
 
@@ -214,6 +217,26 @@ class SolutionModelSpec(_Model):
     dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01
 
 
+class ParallelSpec(_Model):
+    """How many evaluations a study asks at once (synchronous batches; see the driver).
+
+    ``contexts``: inner loops run concurrently, each new context chosen jointly with the
+    running ones (their solutions fantasized at the solution model's mean: kriging believer);
+    ``inner_batch``: points per inner step of each context (UCB on the GP conditioned on the
+    batch's pending points at their posterior mean, GP-BUCB; ``qlognei`` with BoTorch's
+    ``X_pending``). A batch holds up to ``contexts × inner_batch`` requests, fixed before any of
+    it is told, so the points asked do not depend on the workers or their timing. The default
+    (1, 1) is the sequential study, exactly.
+    """
+
+    contexts: Annotated[int, Field(ge=1, le=MAX_PARALLEL_CONTEXTS)] = 1
+    inner_batch: Annotated[int, Field(ge=1, le=MAX_INNER_BATCH)] = 1
+
+    @property
+    def batched(self) -> bool:
+        return self.contexts > 1 or self.inner_batch > 1
+
+
 class StudySpec(_Model):
     """A whole study (DESIGN.md §4).
 
@@ -235,6 +258,7 @@ class StudySpec(_Model):
     inner: InnerSpec = Field(default_factory=InnerSpec)
     surrogate: SurrogateSpec = Field(default_factory=SurrogateSpec)
     solution_model: SolutionModelSpec = Field(default_factory=SolutionModelSpec)
+    parallel: ParallelSpec = Field(default_factory=ParallelSpec)
     seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = 0
 
     @model_validator(mode="after")
@@ -269,6 +293,17 @@ class StudySpec(_Model):
         if self.objective.constraints and self.surrogate.replacement != "fifo":
             raise ValueError("objective.constraints need surrogate.replacement 'fifo' (every "
                              "outcome's GP keeps the same points)")
+        par = self.parallel
+        if par.contexts > self.outer.iterations:
+            raise ValueError(f"parallel.contexts ({par.contexts}) must be <= outer.iterations "
+                             f"({self.outer.iterations}): one running inner loop per context")
+        if par.inner_batch > self.inner.iterations:
+            raise ValueError(f"parallel.inner_batch ({par.inner_batch}) must be <= "
+                             f"inner.iterations ({self.inner.iterations})")
+        if par.contexts > 1 and self.outer.sampling == "regret":
+            raise ValueError("parallel.contexts > 1 does not go with outer.sampling 'regret' "
+                             "(it ranks contexts by the current policy, not known for running "
+                             "contexts): use logdet, trace, ipv, random or grid")
         obj = self.objective
         if self.surrogate.noise == "known" and obj.target != "value" and \
                 obj.outcomes[obj.target].aggregate in ("min", "max"):

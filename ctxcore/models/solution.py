@@ -214,6 +214,24 @@ class SolutionModel(HyperparameterBacked):
         self.zvars.append(np.zeros(self.q) if z_var is None else np.asarray(z_var, float))
         self._model = None
 
+    def believing(self, thetas: list[np.ndarray]) -> SolutionModel:
+        """A copy with the same hyperparameters that believes a solution at each pending
+        context (actual units) equal to this model's posterior mean there (kriging believer;
+        each z* noise variance, with ``argmax_spread``, the mean of the known ones). A GP's
+        variance does not depend on the values, so log-det, trace and ipv of the copy account
+        for the pending contexts exactly. No refit."""
+        other = SolutionModel(self.contexts, self.variables, kernel=self.kernel,
+                              outputs=self.outputs, noise=self.noise, dkl_steps=self.dkl_steps,
+                              dkl_lr=self.dkl_lr)
+        other.thetas, other.zs, other.zvars = list(self.thetas), list(self.zs), list(self.zvars)
+        other.params = self.params
+        if thetas:
+            mean, _ = self.posterior(np.array(thetas, float))
+            z_var = np.mean(np.array(self.zvars), axis=0)
+            for t, m in zip(thetas, mean, strict=True):
+                other.add(np.asarray(t, float), self.variables.clip(m), z_var)
+        return other
+
     def _data_kernel(self) -> Kernel:
         d = self.contexts.dim
         if self.kernel == "dkl":

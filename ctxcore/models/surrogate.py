@@ -170,6 +170,29 @@ class Surrogate(HyperparameterBacked):
         idxs = [i for i, o in enumerate(self.outer) if o == crowded]
         return min(idxs, key=lambda i: (self.y[i], i))  # worst value, then oldest
 
+    def believing(self, pending: Sequence[tuple[np.ndarray, np.ndarray]]) -> Surrogate:
+        """A copy with the same hyperparameters that believes each pending ``(z, θ)`` (actual
+        units) observed at this model's posterior mean (kriging believer). Its mean is this
+        model's; its variance shrinks at and near the pending points (GP-BUCB, Desautels et
+        al. 2014), so a batch's next UCB point goes elsewhere. No refit; the copy has no cap."""
+        other = Surrogate(self.variables, self.contexts, kernel=self.kernel,
+                          max_points=self.n + len(pending) + 1, replacement="fifo",
+                          warp=self.warp, noise=self.noise)
+        other.X, other.y = list(self.X), list(self.y)
+        other.yvar, other.outer = list(self.yvar), list(self.outer)
+        other.params = self.params
+        if not pending:
+            return other
+        zs = np.array([p[0] for p in pending], float)
+        thetas = np.array([p[1] for p in pending], float)
+        mean, _ = self.predict(zs, thetas)  # warped sign·J
+        raw = np.sign(mean) * np.expm1(np.abs(mean)) if self.warp == "bilog" else mean
+        known = [v for v in self.yvar if v is not None]
+        yvar = float(np.median(known)) if known else None
+        for z, t, y in zip(zs, thetas, raw, strict=True):
+            other.add(z, t, float(y), -1, yvar=yvar if self.noise == "known" else None)
+        return other
+
     # -- model -----------------------------------------------------------------------------
     def _build(self, init_seed: int | None = None) -> SingleTaskGP:
         if self.n == 0:
@@ -212,7 +235,8 @@ class Surrogate(HyperparameterBacked):
         return self._argmax_at(UpperConfidenceBound(self.model, beta=beta), theta, seed, opts)
 
     def nei_argmax(self, theta: np.ndarray, seed: int, opts: AcqOptions = AcqOptions(),
-                   constraints: Sequence[ConstraintModel] = ()) -> np.ndarray:
+                   constraints: Sequence[ConstraintModel] = (),
+                   pending: Sequence[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
         """``argmax_z`` of BoTorch's log noisy expected improvement at θ (fixed), weighted by
         the probability of satisfying ``constraints`` (each outcome its own GP).
 
@@ -236,6 +260,10 @@ class Surrogate(HyperparameterBacked):
                 }
             else:
                 model, extra = self.model, {}
+            if pending:
+                extra["X_pending"] = torch.tensor(np.array(
+                    [np.concatenate([self.variables.to_unit(z), self.contexts.to_unit(t)])
+                     for z, t in pending]), dtype=DTYPE)
             acq = qLogNoisyExpectedImprovement(
                 model, X_baseline=torch.tensor(baseline, dtype=DTYPE), sampler=sampler,
                 prune_baseline=True, **extra)
