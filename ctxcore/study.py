@@ -97,6 +97,60 @@ def evaluate_request(runner: BatchRunner, objective: ObjectiveLike, request: Req
     return Evaluation(request, aggregate(runs), runs, "done", None, time.perf_counter() - t0)
 
 
+class _RequestsSink(MemorySink[tuple[int, int]]):
+    """Outcomes keyed ``(request index, batch index)``; calls ``complete(i)`` the moment the
+    last batch of request ``i`` is stored."""
+
+    def __init__(self, sizes: list[int], complete: Callable[[int], None]) -> None:
+        super().__init__()
+        self.sizes, self.complete = sizes, complete
+        self.count = [0] * len(sizes)
+
+    def stored(self, key: tuple[int, int], outcome: Any) -> None:
+        if key in self.outcomes:
+            return
+        super().stored(key, outcome)
+        i = key[0]
+        self.count[i] += 1
+        if self.count[i] == self.sizes[i]:
+            self.complete(i)
+
+
+def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
+                      requests: list[Request], batch_size: int,
+                      on_done: Callable[[Evaluation], None] | None = None) -> list[Evaluation]:
+    """Run every seed of several requests at once: all their batches go to the runner
+    together (its window), and ``on_done(evaluation)`` is called as each request completes,
+    in completion order. A batch that fails on every attempt fails its own request only (the
+    others' batches still in flight are resubmitted). Returns the evaluations in request
+    order."""
+    t0 = time.perf_counter()
+    splits = [split_batches(r.seeds, batch_size) for r in requests]
+    done: dict[int, Evaluation] = {}
+
+    def finish(ev: Evaluation, i: int) -> None:
+        done[i] = ev
+        if on_done is not None:
+            on_done(ev)
+
+    def complete(i: int) -> None:
+        runs = results_of({b: sink.outcomes[(i, b)] for b in range(len(splits[i]))})
+        finish(Evaluation(requests[i], aggregate(runs), runs, "done", None,
+                          time.perf_counter() - t0), i)
+
+    sink = _RequestsSink([len(b) for b in splits], complete)
+    jobs = [Job((i, b), Batch.repeat(objective, r.z, r.theta, seeds))
+            for i, r in enumerate(requests) for b, seeds in enumerate(splits[i])]
+    while todo := [j for j in jobs if j.key[0] not in done and j.key not in sink.outcomes]:
+        try:
+            runner.run(todo, sink)
+        except RunFailed as exc:
+            i = exc.key[0]  # type: ignore[index]
+            finish(Evaluation(requests[i], None, [], "failed", str(exc),
+                              time.perf_counter() - t0), i)
+    return [done[i] for i in range(len(requests))]
+
+
 def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
               executor: Executor | None = None, progress: ProgressFn | None = None,
               study_id: str | None = None, attempts: int = 3,
@@ -108,6 +162,10 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         objective: ``f(z, theta, seed) -> float | Mapping``; ``None`` uses ``spec.objective``.
         executor: where runs happen; ``None`` runs them in this process.
         progress: called after every evaluation with the driver and the evaluation.
+
+    With ``parallel`` settings every request of a batch is dispatched at once (all their
+    simulation batches through one :class:`BatchRunner`), each told as it completes; the
+    driver refits when the last one is told.
         attempts, batch_timeout: the batch runner's failure rule (:mod:`ctxcore.runner`), as in
             the service: a batch whose objective raises or returns NaN/inf, or runs longer than
             ``batch_timeout`` seconds, is run again, up to ``attempts`` times in all.
@@ -125,13 +183,19 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
     driver = StudyDriver(spec, study_id=study_id)
     evaluations: list[Evaluation] = []
     t0 = time.perf_counter()
-    while (req := driver.ask()) is not None:
-        ev = evaluate_request(runner, fn, req, spec.objective.batch_size)
+
+    def tell(ev: Evaluation) -> None:
         summary = summarize_runs(ev.runs) if ev.runs else None  # once: variance and outcomes
-        driver.tell(req, ev.value, value_variance(summary, len(ev.runs)), summary)
+        driver.tell(ev.request, ev.value, value_variance(summary, len(ev.runs)), summary)
         evaluations.append(ev)
         if progress is not None:
             progress(driver, ev)
+
+    if not driver.batched:
+        while (req := driver.ask()) is not None:
+            tell(evaluate_request(runner, fn, req, spec.objective.batch_size))
+    while driver.ask_batch():
+        evaluate_requests(runner, fn, driver.untold, spec.objective.batch_size, on_done=tell)
     if driver.policy is None:
         raise StudyStateError("the study finished without a policy")
     return StudyResult(spec, driver.policy, evaluations, list(driver.solutions),

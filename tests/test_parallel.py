@@ -282,3 +282,54 @@ def test_bad_parallel_settings_name_the_field(over, field):
         d[key] = {**d.get(key, {}), **val}
     with pytest.raises(SpecError, match=field.replace("(", r"\(").replace(")", r"\)")):
         StudySpec.parse(d)
+
+
+# -- run_study dispatches a whole batch ---------------------------------------------------------
+def test_run_study_dispatches_batches_and_equals_the_driver_by_hand():
+    import ctxcore
+    from ctxcore.executors import ProcessPoolExecutor
+
+    sp = spec_2d(objective={"simulations": 4, "batch_size": 2,
+                            "params": {"latency": 0.02, "noise_sd": 0.01}},
+                 outer={"iterations": 3, "initial": 2}, inner={"iterations": 2, "initial": 2})
+    seen: list[int] = []
+    with ProcessPoolExecutor(2) as pool:
+        res = ctxcore.run_study(sp, executor=pool,
+                                progress=lambda d, ev: seen.append(len(d.untold)))
+    assert len(res.evaluations) == sp.total_evaluations == 2 + 3 * 2
+    assert all(e.status == "done" and len(e.runs) == 4 for e in res.evaluations)
+    # the driver by hand, told the same values in batch order: the same points and policy
+    f = get("synthetic.latency", latency=0.0, noise_sd=0.01)
+    d = StudyDriver(sp)
+    asked = []
+    while batch := d.ask_batch():
+        for r in batch:
+            d.tell(r, aggregate([f(r.z, r.theta, s) for s in r.seeds]))
+            asked.append(r)
+    key = lambda r: (r.outer, r.inner)  # noqa: E731
+    assert sorted(asked, key=key) == sorted((e.request for e in res.evaluations), key=key)
+    for e in res.evaluations:
+        assert e.value == pytest.approx(aggregate([f(e.request.z, e.request.theta, s)
+                                                   for s in e.request.seeds]), abs=1e-12)
+    assert res.policy.to_json() == d.policy.to_json()
+    assert 0 in seen and max(seen) >= 1  # told one by one, the batch pending in between
+
+
+def test_run_study_batch_with_a_failing_request_fails_only_that_one():
+    import ctxcore
+
+    sp = StudySpec.model_validate({
+        "name": "f", "objective": {"name": "tests.test_driver:_raising_objective",
+                                   "simulations": 2, "batch_size": 1},
+        "contexts": [{"name": "t", "low": 0, "high": 2}],
+        "variables": [{"name": "z", "low": -1, "high": 2}],
+        "outer": {"iterations": 2, "initial": 1}, "inner": {"iterations": 2, "initial": 4},
+        "parallel": {"contexts": 2, "inner_batch": 2}, "seed": 1})
+    res = ctxcore.run_study(sp, attempts=2)
+    failed = [e for e in res.evaluations if e.status == "failed"]
+    done = [e for e in res.evaluations if e.status == "done"]
+    assert len(failed) + len(done) == sp.total_evaluations
+    assert failed and done
+    assert all(e.request.z[0] > 1.0 and "simulator diverged" in e.error for e in failed)
+    assert all(e.request.z[0] <= 1.0 and e.value == pytest.approx(
+        float(e.request.z[0]) ** 2) for e in done)
