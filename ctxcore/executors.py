@@ -386,7 +386,12 @@ class ProcessPoolExecutor(Executor):
             p.terminate()
         for p in processes:
             p.join(5)
-        self._started.put(None)
+        # a process terminated while reporting its start leaves the queue's write lock held:
+        # a plain put would then block this close forever (seen when shutting down while
+        # batches run); put from a daemon thread and give up on it after 5 s
+        stopper = threading.Thread(target=self._started.put, args=(None,), daemon=True)
+        stopper.start()
+        stopper.join(5)
         self._listener.join(5)
         self._shared_dir.cleanup()
 

@@ -75,3 +75,105 @@ def test_two_studies_at_once_ask_what_each_asks_alone(tmp_path) -> None:
             [list(e.request.z) for e in ref.evaluations]
     alone = sum(r.seconds for r in refs)
     print(f"two studies at once: {both:.1f} s; one after the other (run_study): {alone:.1f} s")
+
+
+def _parallel_spec(seed: int, name: str) -> dict:
+    return {
+        "name": name,
+        "objective": {"name": "synthetic.latency", "simulations": 4, "batch_size": 2,
+                      "params": {"latency": 0.02}},
+        "contexts": [{"name": "t1", "low": 0.0, "high": 2.0},
+                     {"name": "t2", "low": 0.0, "high": 2.0}],
+        "variables": [{"name": "z1", "low": -1.0, "high": 2.0},
+                      {"name": "z2", "low": -1.0, "high": 2.0}],
+        "outer": {"iterations": 4, "initial": 2},
+        "inner": {"iterations": 2, "initial": 2},
+        "parallel": {"contexts": 2, "inner_batch": 2},
+        "seed": seed,
+    }
+
+
+def _by_position(evaluations, key):
+    return sorted(evaluations, key=key)
+
+
+def _wait_done(rt, ids, timeout=240.0, until=None):
+    deadline = time.monotonic() + timeout
+    while any(rt.service.get(i).status in ("queued", "running") for i in ids):
+        assert time.monotonic() < deadline
+        if until is not None and until():
+            return
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(400)
+def test_two_parallel_studies_dispatch_batches_and_ask_what_each_asks_alone(tmp_path) -> None:
+    """Two studies with parallel settings on one orchestrator (a 2-process pool): both
+    complete, each with exactly the evaluations and policy of run_study alone; the stored
+    order of tells is a valid restore order (a new driver rebuilt from SQL asks nothing)."""
+    from ctxcore.executors import InProcessExecutor
+    from services.api.orchestrator import restore_driver
+
+    specs = [_parallel_spec(1, "a"), _parallel_spec(2, "b")]
+    refs = [ctxcore.run_study(StudySpec.model_validate(s), executor=InProcessExecutor())
+            for s in specs]
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'ctx.db'}", workers=2,
+                        resume_on_start=False)
+    rt = start_runtime(settings, scan_orphans=False)
+    try:
+        ids = [rt.service.create(StudySpec.model_validate(s)).id for s in specs]
+        _wait_done(rt, ids)
+        assert [rt.service.get(i).status for i in ids] == ["completed", "completed"]
+        evs = [rt.service.all_evaluations(i) for i in ids]
+        store = rt.orchestrator.store
+        drivers = [restore_driver(store, i, StudySpec.model_validate(s))
+                   for i, s in zip(ids, specs, strict=True)]
+        solutions = [store.solutions(i) for i in ids]
+        policies = [store.policy(i) for i in ids]
+    finally:
+        rt.close()
+    for got, ref, drv, sols, pol in zip(evs, refs, drivers, solutions, policies, strict=True):
+        g = _by_position(got, key=lambda e: (e.outer, e.inner))
+        r = _by_position(ref.evaluations, key=lambda e: (e.outer, e.inner))
+        assert [e.value for e in g] == [e.value for e in r]
+        assert [list(e.variables.values()) for e in g] == [list(e.request.z) for e in r]
+        assert drv.done and drv.ask_batch() == []
+        strip = lambda art: {k: v for k, v in art.items() if k != "study_id"}  # noqa: E731
+        assert strip(drv.policy.artifact) == strip(ref.policy.artifact)
+        assert sorted(s.outer for s in sols) == list(range(4))
+        assert pol.version == ref.policy.version
+
+
+@pytest.mark.timeout(400)
+def test_parallel_study_resumes_after_a_shutdown_mid_batch(tmp_path) -> None:
+    """Shut the orchestrator down while a batch is partly told; a new one resumes the study
+    from SQL (checkpoint + told evaluations) and ends with run_study's evaluations."""
+    from ctxcore.executors import InProcessExecutor
+
+    spec = _parallel_spec(3, "r")
+    ref = ctxcore.run_study(StudySpec.model_validate(spec), executor=InProcessExecutor())
+    url = f"sqlite:///{tmp_path / 'ctx.db'}"
+    rt = start_runtime(Settings(database_url=url, workers=2, resume_on_start=False),
+                       scan_orphans=False)
+    try:
+        sid = rt.service.create(StudySpec.model_validate(spec)).id
+        # stop once some evaluations are told but not a whole number of 4-request batches
+        _wait_done(rt, [sid], until=lambda: rt.service.get(sid).progress.evaluations % 4 != 0
+                   and rt.service.get(sid).progress.evaluations > 4)
+        cut = rt.service.get(sid).progress.evaluations
+    finally:
+        rt.close()
+    rt = start_runtime(Settings(database_url=url, workers=2, resume_on_start=True),
+                       scan_orphans=False)
+    try:
+        _wait_done(rt, [sid])
+        assert rt.service.get(sid).status == "completed"
+        got = rt.service.all_evaluations(sid)
+    finally:
+        rt.close()
+    print(f"cut after {cut} told evaluations")
+    g = _by_position(got, key=lambda e: (e.outer, e.inner))
+    r = _by_position(ref.evaluations, key=lambda e: (e.outer, e.inner))
+    assert len(g) == len(r) == StudySpec.model_validate(spec).total_evaluations
+    assert [e.value for e in g] == [e.value for e in r]
+    assert [list(e.variables.values()) for e in g] == [list(e.request.z) for e in r]

@@ -259,6 +259,14 @@ class StudyRunner(threading.Thread):
                 status = "running"  # paused and resumed during the last evaluation: go on
             if status != "running":
                 return  # paused or cancelled (or failed by another hand)
+            if driver.batched:  # every untold request of the batch at once
+                if not driver.ask_batch():
+                    self.store.transition(self.study_id, ("running",), "completed")
+                    return
+                finished, best = self._evaluate_batch(spec, driver, objective, best)
+                if not finished:
+                    return
+                continue
             req = driver.ask()
             if req is None:
                 self.store.transition(self.study_id, ("running",), "completed")
@@ -327,6 +335,128 @@ class StudyRunner(threading.Thread):
         if policy is not None and driver.policy is not None:
             self.orch._published(self.study_id, driver.policy)
         return True, best
+
+
+    # -- a batch of evaluations (parallel settings) -----------------------------------------
+    def _evaluate_batch(self, spec: StudySpec, driver: StudyDriver,
+                        objective: ObjectiveHandle, best: float | None
+                        ) -> tuple[bool, float | None]:
+        """Open every untold request of the driver's batch, dispatch all their simulation
+        batches at once (one :class:`BatchRunner` run, its window), and store and tell each
+        evaluation the moment its last batch is stored (the driver refits after the last).
+        ``(False, best)`` when interrupted or the lease was lost."""
+        states: list[_Open] = []
+        base = len(driver.history)
+        for i, req in enumerate(driver.untold):
+            batches = split_batches(req.seeds, spec.objective.batch_size)
+            opened = self.store.open_evaluation(
+                self.study_id, base + i, req.outer, req.inner, req.kind, list(req.z),
+                list(req.theta), list(req.seeds), batches, owner=self.orch.owner,
+                epoch=self.epoch)
+            if opened is None:  # the lease was lost: stop driving
+                return False, best
+            eval_id, rows = opened
+            results = {b: list(r.results or []) for b, r in rows.items() if r.status == "done"}
+            states.append(_Open(req, eval_id, batches, results,
+                                {r.worker for r in rows.values()
+                                 if r.status == "done" and r.worker}))
+        state = {"best": best, "lost": False}
+        told: set[int] = set()
+
+        def complete(i: int, error: str | None = None) -> None:
+            if i in told or state["lost"]:
+                return
+            told.add(i)
+            ok, state["best"] = self._tell(spec, driver, states[i], error, state["best"],
+                                           seq=True)
+            if not ok:
+                state["lost"] = True
+
+        for i, st in enumerate(states):  # every batch stored before a restart: tell it now
+            if len(st.results) == len(st.batches):
+                complete(i)
+        sink = _BatchSink(self, states, complete)
+        while not state["lost"] and (todo := [
+                Job((i, b), Batch.repeat(objective, st.req.z, st.req.theta, seeds))
+                for i, st in enumerate(states) if i not in told
+                for b, seeds in enumerate(st.batches) if b not in st.results]):
+            try:
+                report = self.batch_runner.run(todo, sink)
+            except RunFailed as exc:
+                complete(exc.key[0], error=str(exc))  # type: ignore[index]
+                continue
+            if report.interrupted:
+                return False, state["best"]
+        return not state["lost"], state["best"]
+
+    def _tell(self, spec: StudySpec, driver: StudyDriver, st: _Open, error: str | None,
+              best: float | None, seq: bool = False) -> tuple[bool, float | None]:
+        """Tell the driver one finished evaluation and store it with the checkpoint, its
+        solutions and policy in one transaction: ``(stored, best value so far)``."""
+        req, batches, results = st.req, st.batches, st.results
+        runs = [r for i in range(len(batches)) if i in results for r in results[i]]
+        value = None if error is not None else aggregate(runs)
+        metrics = summarize_runs(runs) if runs and error is None else None
+        told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
+        best = spec.best([best, value], key=lambda v: v)
+        policy = None
+        sols = [(s.outer, list(s.theta), list(s.z)) for s in told.solutions]
+        if told.policy_version is not None and driver.policy is not None:
+            policy = (told.policy_version, driver.policy.artifact)
+        outcome = EvaluationOutcome(
+            value=value, status="failed" if error is not None else "done", error=error,
+            metrics=metrics, workers=sorted(st.workers), checkpoint=told.checkpoint,
+            next_position=driver.position, best_value=best,
+            solution=sols[-1] if sols else None, policy=policy,
+            more_solutions=tuple(sols[:-1]), seq=len(driver.history) - 1 if seq else None)
+        if not self.store.finish_evaluation(self.study_id, st.eval_id, outcome,
+                                            owner=self.orch.owner, epoch=self.epoch):
+            log.warning("study %s: evaluation %d not stored (lease lost or cancelled)",
+                        self.study_id, st.eval_id)
+            return False, best
+        if policy is not None and driver.policy is not None:
+            self.orch._published(self.study_id, driver.policy)
+        return True, best
+
+
+class _Open:
+    """An opened evaluation of a batch: its request, row id, seed batches, the runs stored so
+    far by batch index and the workers that ran them."""
+
+    def __init__(self, req: Request, eval_id: int, batches: list[list[int]],
+                 results: dict[int, list[dict[str, float]]], workers: set[str]) -> None:
+        self.req, self.eval_id, self.batches = req, eval_id, batches
+        self.results, self.workers = results, workers
+        self.offsets = np.cumsum([0] + [len(b) for b in batches]).tolist()
+
+
+class _BatchSink:
+    """The batch runner's sink for a batch of evaluations, keys ``(request, batch index)``:
+    each batch stored in SQL as it arrives; ``complete(i)`` once request ``i`` has them all."""
+
+    def __init__(self, runner: StudyRunner, states: list[_Open],
+                 complete: Callable[[int], None]) -> None:
+        self.runner, self.states, self.complete = runner, states, complete
+
+    def dispatched(self, key: tuple[int, int], counted: bool) -> int:
+        return self.runner.store.mark_dispatched(self.states[key[0]].eval_id, key[1],
+                                                 counted=counted)
+
+    def stored(self, key: tuple[int, int], outcome: BatchOutcome) -> None:
+        r, st = self.runner, self.states[key[0]]
+        if key[1] in st.results:
+            return
+        r.store.store_batch_result(r.study_id, st.eval_id, key[1], outcome.runs,
+                                   outcome.worker, outcome.seconds, st.offsets[key[1]],
+                                   owner=r.orch.owner, epoch=r.epoch)
+        r.orch._observe_batch(outcome.seconds)
+        st.results[key[1]] = list(outcome.runs)
+        st.workers.add(outcome.worker)
+        if len(st.results) == len(st.batches):
+            self.complete(key[0])
+
+    def attempt_failed(self, key: tuple[int, int], attempt: int, reason: str) -> None:
+        self.runner.store.batch_failed(self.states[key[0]].eval_id, key[1], reason)
 
 
 class _StoreSink:

@@ -72,6 +72,11 @@ class EvaluationOutcome:
     best_value: float | None
     solution: tuple[int, list[float], list[float]] | None = None  # (outer, θ, z*)
     policy: tuple[int, dict[str, Any]] | None = None  # (version, artifact)
+    #: further solutions finished by the same tell (a batch of parallel inner loops)
+    more_solutions: tuple[tuple[int, list[float], list[float]], ...] = ()
+    #: the evaluation's place in the order of tells (parallel settings: a batch's requests
+    #: are opened together and told in the order they complete); None keeps the opened seq
+    seq: int | None = None
 
 
 class Store:
@@ -349,7 +354,8 @@ class Store:
                             .values(value=outcome.value, status=outcome.status,
                                     error=outcome.error, metrics=outcome.metrics,
                                     workers=outcome.workers, finished_at=now,
-                                    seconds=(now - ev.started_at).total_seconds()))
+                                    seconds=(now - ev.started_at).total_seconds(),
+                                    **({} if outcome.seq is None else {"seq": outcome.seq})))
             if res.rowcount != 1:
                 return False
             # the one checkpoint of the study (the row is locked above: no racing insert)
@@ -365,8 +371,8 @@ class Store:
                 "current_inner": outcome.next_position[1],
                 "best_value": outcome.best_value, "updated_at": now,
             }
-            if outcome.solution is not None:
-                j, theta, z = outcome.solution
+            for j, theta, z in (*outcome.more_solutions,
+                                *(() if outcome.solution is None else (outcome.solution,))):
                 s.add(SolutionRow(study_id=study_id, outer=j, theta=theta, z=z))
             if outcome.policy is not None:
                 version, artifact = outcome.policy
