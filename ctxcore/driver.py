@@ -16,6 +16,17 @@ Sequence of a study (``J`` outer iterations, ``K`` inner iterations, ``n₀`` in
 * end of the inner loop: ``z*_j = argmax_z μ_o(z, θ_j)`` (or the best observed, or the evaluated
   z with the best posterior mean), ``GP_s`` is refitted on ``(θ, z*)`` and a new policy version
   is published.
+
+Several pending requests (``parallel.contexts`` P × ``parallel.inner_batch`` q): the study is a
+sequence of synchronous batches fixed by :func:`batch_schedule` (the spec alone). Up to P inner
+loops run at once (a finished one frees its slot for the next context); each contributes up to
+q consecutive steps to a batch. A new context is chosen with the running ones' solutions
+believed at GP_s's mean (kriging believer, so log-det/trace/ipv see them); within a batch each
+acquisition sees every point chosen before it (UCB on GP_o conditioned on them at its mean,
+GP-BUCB; qLogNEI with ``X_pending``). ``ask_batch()`` returns the batch; its requests are told
+in any order, the data applied in the batch's order and every GP refitted once, after the
+last. The points asked do not depend on the workers or their timing; restore works with a
+partly told batch. With P = q = 1 none of this runs: the driver is the sequential one.
 """
 
 from __future__ import annotations

@@ -1,0 +1,161 @@
+"""Scaling of one study over Celery worker processes: sequential against parallel settings.
+
+    python bench/bench_scaling.py run [--workers 1 2 4 8 16] [--latency 0.3] [--setting seq ...]
+    python bench/bench_scaling.py report      # bench/results/scaling.json from the runs so far
+
+One study on ``synthetic.latency`` (every run waits ``--latency`` seconds: latency-bound, so
+16 workers fit on a 2-core machine) is submitted to an in-process service runtime (the
+orchestrator, a SQLite store, the Celery executor) with ``ctx worker -c N`` on a Redis broker
+(database 11, flushed before each run). Wall time is from ``create`` to ``completed``;
+throughput is evaluations per minute; parallel efficiency is ``T(1) / (N · T(N))`` against one
+worker with the same settings. Each finished run is appended to
+``bench/results/scaling.jsonl`` and skipped when the command is run again (resumable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import CTX, RESULTS, start, stop, write_result  # noqa: E402
+
+BROKER = "redis://127.0.0.1:6379/11"
+RUNS = RESULTS / "scaling.jsonl"
+#: name -> parallel settings
+SETTINGS = {"seq": {"contexts": 1, "inner_batch": 1},
+            "p4q2": {"contexts": 4, "inner_batch": 2},
+            "p8q2": {"contexts": 8, "inner_batch": 2}}
+
+
+def spec(setting: str, latency: float, seed: int = 0) -> dict[str, Any]:
+    """The issue's study: 36 evaluations of 4 runs (one run per Celery batch)."""
+    return {
+        "name": f"scaling-{setting}",
+        "objective": {"name": "synthetic.latency", "simulations": 4, "batch_size": 1,
+                      "params": {"latency": latency}},
+        "contexts": [{"name": "t1", "low": 0, "high": 2}, {"name": "t2", "low": 0, "high": 2}],
+        "variables": [{"name": "z1", "low": -1, "high": 2}, {"name": "z2", "low": -1, "high": 2}],
+        "outer": {"iterations": 8, "initial": 4},
+        "inner": {"iterations": 4, "initial": 4},
+        "parallel": SETTINGS[setting],
+        "seed": seed,
+    }
+
+
+def done_runs() -> list[dict[str, Any]]:
+    if not RUNS.exists():
+        return []
+    return [json.loads(line) for line in RUNS.read_text().splitlines() if line.strip()]
+
+
+def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
+    import redis
+
+    from ctxcore.spec import StudySpec
+    from services.api.main import start_runtime
+    from services.api.settings import Settings
+
+    redis.Redis.from_url(BROKER).flushdb()
+    tmp = Path(tempfile.mkdtemp(prefix="ctx-scaling-"))
+    log = tmp / "worker.log"
+    worker = start([CTX, "worker", "-c", str(workers), "-n", f"scale-{uuid.uuid4().hex[:6]}@%h"],
+                   {"CTX_BROKER_URL": BROKER}, log)
+    try:
+        deadline = time.monotonic() + 180
+        while log.read_bytes().count(b"ready.") < 1:
+            if worker.poll() is not None or time.monotonic() > deadline:
+                raise SystemExit(f"worker did not start:\n{log.read_text()[-3000:]}")
+            time.sleep(0.3)
+        settings = Settings(database_url=f"sqlite:///{tmp / 'ctx.db'}", broker_url=BROKER,
+                            workers=workers, resume_on_start=False)
+        rt = start_runtime(settings, scan_orphans=False)
+        try:
+            sp = StudySpec.model_validate(spec(setting, latency))
+            t0 = time.monotonic()
+            sid = rt.service.create(sp).id
+            last = -1
+            while (row := rt.service.get(sid)).status in ("queued", "running"):
+                if row.progress.evaluations != last:
+                    last = row.progress.evaluations
+                    print(f"  {setting} N={workers}: {last}/{sp.total_evaluations} evaluations, "
+                          f"{time.monotonic() - t0:.1f} s", flush=True)
+                time.sleep(0.05)
+            wall = time.monotonic() - t0
+            if row.status != "completed":
+                raise SystemExit(f"study ended {row.status}: {row.error}")
+            evs = rt.service.all_evaluations(sid)
+            workers_seen = sorted({w for e in evs for w in e.workers})
+        finally:
+            rt.close()
+    finally:
+        stop(worker)
+    n = len(evs)
+    return {"setting": setting, "parallel": SETTINGS[setting], "workers": workers,
+            "latency": latency, "evaluations": n, "runs": n * 4, "wall_s": round(wall, 2),
+            "evaluations_per_min": round(60 * n / wall, 2),
+            "worker_hosts": len(workers_seen), "values": [e.value for e in evs]}
+
+
+def report() -> dict[str, Any]:
+    rows = done_runs()
+    table: dict[str, Any] = {}
+    for r in rows:
+        key = f"{r['setting']}@{r['latency']:g}s"
+        table.setdefault(key, {})[str(r["workers"])] = {
+            k: r[k] for k in ("wall_s", "evaluations_per_min", "evaluations", "runs")}
+    for by_n in table.values():
+        t1 = by_n.get("1", {}).get("wall_s")
+        for n, fig in by_n.items():
+            if t1:
+                fig["speedup_vs_1"] = round(t1 / fig["wall_s"], 2)
+                fig["efficiency"] = round(t1 / (int(n) * fig["wall_s"]), 3)
+    for key, by_n in table.items():
+        lat = key.split("@")[1]
+        seq = table.get(f"seq@{lat}", {})
+        for n, fig in by_n.items():
+            if n in seq:
+                fig["speedup_vs_sequential_same_workers"] = round(seq[n]["wall_s"] /
+                                                                  fig["wall_s"], 2)
+    return {"study": spec("seq", 0.3) | {"parallel": "see settings"}, "settings": SETTINGS,
+            "table": table}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    run = sub.add_parser("run")
+    run.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4, 8, 16])
+    run.add_argument("--setting", nargs="+", default=["seq", "p4q2"], choices=list(SETTINGS))
+    run.add_argument("--latency", type=float, default=0.3)
+    sub.add_parser("report")
+    args = ap.parse_args()
+    if args.cmd == "run":
+        os.environ.setdefault("CTX_LOG_LEVEL", "warning")
+        for setting in args.setting:
+            for n in args.workers:
+                if any(r["setting"] == setting and r["workers"] == n and
+                       r["latency"] == args.latency for r in done_runs()):
+                    print(f"{setting} N={n} latency {args.latency:g}: done already, skipped")
+                    continue
+                print(f"{setting} N={n} latency {args.latency:g} s: starting", flush=True)
+                res = run_one(setting, n, args.latency)
+                RUNS.parent.mkdir(parents=True, exist_ok=True)
+                with RUNS.open("a") as fh:
+                    fh.write(json.dumps(res) + "\n")
+                print(f"{setting} N={n}: {res['wall_s']} s, {res['evaluations_per_min']} "
+                      f"evaluations/min", flush=True)
+    write_result("scaling", report(), command="python bench/bench_scaling.py " +
+                 " ".join(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()
