@@ -215,6 +215,16 @@ def test_create_rejects_invalid_spec_naming_fields(client: TestClient) -> None:
     assert client.get("/studies").json()["count"] == 0
 
 
+def test_create_rejects_bad_parallel_settings_naming_the_field(client: TestClient) -> None:
+    r = client.post("/studies", json={**TINY_SPEC, "parallel": {"contexts": 0, "inner_batch": 99}})
+    assert r.status_code == 422
+    assert {"parallel.contexts", "parallel.inner_batch"} <= {e["field"] for e in r.json()["errors"]}
+    r = client.post("/studies", json={**TINY_SPEC, "parallel": {"contexts": 64}})
+    assert r.status_code == 422
+    assert "parallel.contexts (64) must be <= outer.iterations" in r.json()["detail"]
+    assert client.get("/studies").json()["count"] == 0
+
+
 def test_tokens_guard_writes_and_policy(tmp_path) -> None:
     settings = Settings(database_url=f"sqlite:///{tmp_path / 't.db'}", workers=0,
                         api_token="w-secret", policy_token="p-secret")
