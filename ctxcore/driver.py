@@ -487,7 +487,8 @@ class StudyDriver:
             solution = self._finish_outer(restored=None)
         return TellResult(solution=solution,
                           policy_version=self.policy_version if solution else None,
-                          checkpoint=self.checkpoint())
+                          checkpoint=self.checkpoint(),
+                          solutions=() if solution is None else (solution,))
 
     def _check_value(self, value: float | None, variance: float | None) -> None:
         if value is not None and not math.isfinite(value):
