@@ -399,7 +399,7 @@ class StudyRunner(threading.Thread):
         value = None if error is not None else aggregate(runs)
         metrics = summarize_runs(runs) if runs and error is None else None
         told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
-        best = spec.best([best, value], key=lambda v: v)
+        best = spec.best([best, score(spec, value, metrics, len(runs))], key=lambda v: v)
         policy = None
         sols = [(s.outer, list(s.theta), list(s.z)) for s in told.solutions]
         if told.policy_version is not None and driver.policy is not None:
