@@ -122,6 +122,16 @@ def redis_broker() -> str:
 
 
 
+def default_sigint() -> None:
+    """``preexec_fn`` for a child a test will Ctrl-C: SIGINT back to its default, because a
+    test run started in the background by a shell without job control (``make test &``)
+    ignores SIGINT, and an ignored signal stays ignored in every child (Python then installs
+    no KeyboardInterrupt handler)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_process(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen[bytes]:
     """Start a subprocess in its own process group (killed as a group in teardown)."""
     fh = log.open("wb")

@@ -25,6 +25,7 @@ from service_fixtures import (  # noqa: F401
     ROOT,
     TINY_SPEC,
     db_url,
+    default_sigint,
     free_port,
     pg_url,
     scratch_pg_database,
@@ -482,7 +483,8 @@ def test_cli_lifecycle_and_outcome_codes(server: Server, tmp_path: Path) -> None
     # Ctrl-C in a watch: a message, 130, and the study keeps running on the server
     watch = subprocess.Popen([CTX, "status", sid, "--watch"], cwd=ROOT,
                              env={**os.environ, "CTX_URL": server.base},
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=default_sigint)
     try:
         assert watch.stderr.readline().startswith("long ")  # the first progress line
         watch.send_signal(signal.SIGINT)

@@ -11,7 +11,15 @@ import time
 
 import pytest
 import yaml
-from service_fixtures import CTX, ROOT, TINY_SPEC, db_url, pg_url, store_fixture  # noqa: F401
+from service_fixtures import (  # noqa: F401
+    CTX,
+    ROOT,
+    TINY_SPEC,
+    db_url,
+    default_sigint,
+    pg_url,
+    store_fixture,
+)
 from sqlalchemy import create_engine, inspect, select
 
 from services.api.db import downgrade, upgrade
@@ -121,7 +129,7 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
            "CTX_TEST_GATE_FREE": "3"}
     cmd = [CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, preexec_fn=default_sigint)
     try:
         db = out / "ctx.db"
         deadline = time.monotonic() + 120
@@ -129,7 +137,11 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
-        time.sleep(1.0)  # the interrupt is handled (study paused) before the run is let go
+        # the interrupt is handled (the study paused in SQL) before the blocked run is let go
+        deadline = time.monotonic() + 60
+        while _status(db) != "paused":
+            assert proc.poll() is None and time.monotonic() < deadline, _status(db)
+            time.sleep(0.1)
         (gate / "open").touch()  # the pool's shutdown waits for the blocked run
         output = proc.communicate(timeout=60)[0].decode()
     finally:
@@ -174,6 +186,17 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     spec_path.write_text(yaml.safe_dump({**spec, "seed": 99}))
     other = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert other.returncode == 2 and "with another spec" in " ".join(other.stderr.split())
+
+
+def _status(db) -> str | None:
+    import sqlite3
+
+    try:
+        with sqlite3.connect(db) as conn:
+            row = conn.execute("select status from studies").fetchone()
+    except sqlite3.OperationalError:  # locked by the writer for a moment: ask again
+        return None
+    return row[0] if row else None
 
 
 def _evaluations_done(db) -> int:
