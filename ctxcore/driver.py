@@ -697,14 +697,8 @@ class StudyDriver:
                 driver.tell(driver.ask(), obs.value, obs.variance,  # type: ignore[arg-type]
                             obs.metrics)
             return driver
-        if checkpoint.get("format") != CHECKPOINT_FORMAT or \
-                checkpoint.get("n_told") != len(observations):
-            raise StudyStateError(
-                f"checkpoint is for {checkpoint.get('n_told')} told values, got "
-                f"{len(observations)}; restore without a checkpoint to replay every fit")
-        solutions = [Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]),
-                              None if s.get("z_var") is None else tuple(s["z_var"]))
-                     for s in checkpoint["solutions"]]
+        _check_checkpoint(checkpoint, len(observations))
+        solutions = _checkpoint_solutions(checkpoint)
         driver._fitting = False
         for obs in observations:
             req = obs.request
@@ -718,13 +712,17 @@ class StudyDriver:
             if driver._inner >= driver.inner_total(driver._outer):
                 driver._finish_outer(solutions[driver._outer])
         driver._fitting = True
-        driver.surrogate.load(checkpoint["surrogate"])
-        for name, c in driver.constraints.items():
-            c.surrogate.load(checkpoint["outcomes"][name])
-        driver.solution_model.load(checkpoint["solution_model"])
-        if driver.solutions:
-            driver._publish()
+        driver._load_checkpoint(checkpoint)
         return driver
+
+    def _load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Every model's hyperparameters from ``checkpoint``, then the policy (no refit)."""
+        self.surrogate.load(checkpoint["surrogate"])
+        for name, c in self.constraints.items():
+            c.surrogate.load(checkpoint["outcomes"][name])
+        self.solution_model.load(checkpoint["solution_model"])
+        if self.solutions:
+            self._publish()
 
     def _restore_batched(self, observations: list[Observation],
                          checkpoint: dict[str, Any] | None) -> StudyDriver:
@@ -745,18 +743,11 @@ class StudyDriver:
             for obs in observations:
                 tell_in_batch(obs)
             return self
-        if checkpoint.get("format") != CHECKPOINT_FORMAT or \
-                checkpoint.get("n_told") != len(observations):
-            raise StudyStateError(
-                f"checkpoint is for {checkpoint.get('n_told')} told values, got "
-                f"{len(observations)}; restore without a checkpoint to replay every fit")
+        _check_checkpoint(checkpoint, len(observations))
         by_key = {(o.request.outer, o.request.inner): o for o in observations}
         if len(by_key) != len(observations):
             raise StudyStateError("two observations of one (outer, inner) position")
-        self._restored = {
-            s["outer"]: Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]),
-                                 None if s.get("z_var") is None else tuple(s["z_var"]))
-            for s in checkpoint["solutions"]}
+        self._restored = {sol.outer: sol for sol in _checkpoint_solutions(checkpoint)}
         self._fitting = False
         used: set[tuple[int, int]] = set()
         while not self.done:  # whole batches: from the observations, nothing fitted or asked
@@ -774,12 +765,7 @@ class StudyDriver:
                 used.add(p)
         self._fitting = True
         self._restored = None
-        self.surrogate.load(checkpoint["surrogate"])
-        for name, c in self.constraints.items():
-            c.surrogate.load(checkpoint["outcomes"][name])
-        self.solution_model.load(checkpoint["solution_model"])
-        if self.solutions:
-            self._publish()
+        self._load_checkpoint(checkpoint)
         # the history in the stored order; the rest belongs to the batch asked now
         mine = {(o.request.outer, o.request.inner): o for o in self.history}
         self.history = [mine[k] for o in observations
@@ -800,3 +786,16 @@ class StudyDriver:
                 f"stored evaluation (outer {told.outer}, inner {told.inner}) z={told.z} "
                 f"θ={told.theta} is not what this spec asks (z={asked.z}, θ={asked.theta}); "
                 "the spec or the library version changed since it was stored")
+
+
+def _check_checkpoint(checkpoint: dict[str, Any], n_told: int) -> None:
+    if checkpoint.get("format") != CHECKPOINT_FORMAT or checkpoint.get("n_told") != n_told:
+        raise StudyStateError(
+            f"checkpoint is for {checkpoint.get('n_told')} told values, got "
+            f"{n_told}; restore without a checkpoint to replay every fit")
+
+
+def _checkpoint_solutions(checkpoint: dict[str, Any]) -> list[Solution]:
+    return [Solution(s["outer"], tuple(s["theta"]), tuple(s["z"]),
+                     None if s.get("z_var") is None else tuple(s["z_var"]))
+            for s in checkpoint["solutions"]]
