@@ -143,10 +143,16 @@ class BatchRunner:
     should_stop: Callable[[], bool] | None = None
     poll: float = 0.2
 
-    def run(self, jobs: Sequence[Job[K]], sink: ResultSink[K]) -> RunReport:
-        """Run every job; returns when all are stored or the run was interrupted.
+    def run(self, jobs: Sequence[Job[K]], sink: ResultSink[K],
+            on_failed: Callable[[K, RunFailed], None] | None = None,
+            group: Callable[[K], Hashable] = lambda key: key) -> RunReport:
+        """Run every job; returns when all are stored (or failed, with ``on_failed``) or the
+        run was interrupted.
 
-        Raises :class:`RunFailed` when a batch used up its attempts.
+        Raises :class:`RunFailed` when a batch used up its attempts, unless ``on_failed`` is
+        given: then ``on_failed(key, error)`` is called, the queued and in-flight jobs of the
+        same ``group(key)`` are dropped (in-flight ones cancelled, never counted as attempts)
+        and the run goes on with the other groups.
         """
         if self.attempts < 1:
             raise ValueError("attempts must be at least 1")
@@ -154,6 +160,7 @@ class BatchRunner:
         flight: dict[futures.Future[BatchOutcome], _InFlight[K]] = {}
         report = RunReport()
         window = self.window or max(1, len(queue))
+        dropped: set[Hashable] = set()  # groups failed by one of their batches (on_failed)
         try:
             while queue or flight:
                 while queue and len(flight) < window:
@@ -182,6 +189,8 @@ class BatchRunner:
                             del flight[fut]
                             failed.append((item, f"batch timed out after {self.timeout:g} s"))
                 for item, why in failed:
+                    if group(item.job.key) in dropped:
+                        continue
                     if why is None:
                         log.warning("batch %s lost; resubmitting it", item.job.key)
                         self._submit(item.job, sink, flight, counted=False)
@@ -189,9 +198,19 @@ class BatchRunner:
                     log.warning("batch %s, attempt %d/%d failed: %s", item.job.key,
                                 item.attempt, self.attempts, why)
                     sink.attempt_failed(item.job.key, item.attempt, why)
-                    if item.attempt >= self.attempts:
-                        raise RunFailed(item.job.key, item.attempt, why)
-                    self._submit(item.job, sink, flight, counted=True)
+                    if item.attempt < self.attempts:
+                        self._submit(item.job, sink, flight, counted=True)
+                        continue
+                    error = RunFailed(item.job.key, item.attempt, why)
+                    if on_failed is None:
+                        raise error
+                    lost = group(item.job.key)
+                    dropped.add(lost)
+                    queue = deque(j for j in queue if group(j.key) != lost)
+                    for fut in [f for f, i in flight.items() if group(i.job.key) == lost]:
+                        fut.cancel()
+                        del flight[fut]
+                    on_failed(item.job.key, error)
             return report
         except _Stopped:
             report.interrupted = True

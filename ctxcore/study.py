@@ -84,23 +84,6 @@ def resolve_objective(spec: StudySpec, objective: ObjectiveLike | None) -> Objec
     return ObjectiveHandle(spec.objective.name, spec.objective.params)
 
 
-def evaluate_request(runner: BatchRunner, objective: ObjectiveLike, request: Request,
-                     batch_size: int) -> Evaluation:
-    """Run every seed of one request in batches of ``batch_size`` under the runner's failure
-    rule (:mod:`ctxcore.runner`); a batch that fails on every attempt gives a ``failed``
-    evaluation with the reason."""
-    t0 = time.perf_counter()
-    jobs = [Job(i, Batch.repeat(objective, request.z, request.theta, seeds))
-            for i, seeds in enumerate(split_batches(request.seeds, batch_size))]
-    sink: MemorySink[int] = MemorySink()
-    try:
-        runner.run(jobs, sink)
-    except RunFailed as exc:
-        return Evaluation(request, None, [], "failed", str(exc), time.perf_counter() - t0)
-    runs = results_of(sink.outcomes)
-    return Evaluation(request, aggregate(runs), runs, "done", None, time.perf_counter() - t0)
-
-
 class _RequestsSink(MemorySink[tuple[int, int]]):
     """Outcomes keyed ``(request index, batch index)``; calls ``complete(i)`` the moment the
     last batch of request ``i`` is stored."""
@@ -123,11 +106,11 @@ class _RequestsSink(MemorySink[tuple[int, int]]):
 def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
                       requests: list[Request], batch_size: int,
                       on_done: Callable[[Evaluation], None] | None = None) -> list[Evaluation]:
-    """Run every seed of several requests at once: all their batches go to the runner
-    together (its window), and ``on_done(evaluation)`` is called as each request completes,
-    in completion order. A batch that fails on every attempt fails its own request only (the
-    others' batches still in flight are resubmitted). Returns the evaluations in request
-    order."""
+    """Run every seed of one or several requests at once, in batches of ``batch_size``: all
+    their batches go to the runner together (its window), and ``on_done(evaluation)`` is
+    called as each request completes, in completion order. A batch that fails on every
+    attempt (:mod:`ctxcore.runner`) fails its own request only, with the reason; the other
+    requests' batches go on undisturbed. Returns the evaluations in request order."""
     t0 = time.perf_counter()
     splits = [split_batches(r.seeds, batch_size) for r in requests]
     done: dict[int, Evaluation] = {}
@@ -142,16 +125,15 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
         finish(Evaluation(requests[i], aggregate(runs), runs, "done", None,
                           time.perf_counter() - t0), i)
 
+    def failed(key: tuple[int, int], exc: RunFailed) -> None:
+        reason = str(RunFailed(key[1], exc.attempts, exc.reason))  # names the batch index
+        finish(Evaluation(requests[key[0]], None, [], "failed", reason,
+                          time.perf_counter() - t0), key[0])
+
     sink = _RequestsSink([len(b) for b in splits], complete)
     jobs = [Job((i, b), Batch.repeat(objective, r.z, r.theta, seeds))
             for i, r in enumerate(requests) for b, seeds in enumerate(splits[i])]
-    while todo := [j for j in jobs if j.key[0] not in done and j.key not in sink.outcomes]:
-        try:
-            runner.run(todo, sink)
-        except RunFailed as exc:
-            i = exc.key[0]  # type: ignore[index]
-            finish(Evaluation(requests[i], None, [], "failed", str(exc),
-                              time.perf_counter() - t0), i)
+    runner.run(jobs, sink, on_failed=failed, group=lambda key: key[0])
     return [done[i] for i in range(len(requests))]
 
 
@@ -195,10 +177,7 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         if progress is not None:
             progress(driver, ev)
 
-    if not driver.batched:
-        while (req := driver.ask()) is not None:
-            tell(evaluate_request(runner, fn, req, spec.objective.batch_size))
-    while driver.ask_batch():
+    while driver.ask_batch():  # sequential specs: a batch of one request
         evaluate_requests(runner, fn, driver.untold, spec.objective.batch_size, on_done=tell)
     if driver.policy is None:
         raise StudyStateError("the study finished without a policy")

@@ -85,6 +85,47 @@ def test_a_failing_attempt_is_retried_then_the_run_fails_with_the_last_reason():
     assert 0 in sink.outcomes  # what was stored stays stored
 
 
+def test_with_on_failed_a_batch_that_uses_up_its_attempts_fails_its_group_only():
+    """Two evaluations' batches in one run: evaluation 0's second batch fails every attempt
+    while its first batch and evaluation 1's second batch are still in flight. Evaluation 0 is
+    failed and its pending batch cancelled; evaluation 1's in-flight batch is neither
+    resubmitted nor charged an attempt (before, it was cancelled with the run and resubmitted
+    as its second attempt)."""
+    err = ObjectiveError("objective raised at seed 2: RuntimeError: diverged")
+    held: dict[int, futures.Future[BatchOutcome]] = {}
+
+    class Held(Scripted):  # seeds 0 and 6 start batches that finish only when released
+        def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+            first = batch.runs[0].seed
+            if first in (0, 6):
+                self.submits.append(first)
+                held[first] = futures.Future()
+                self.batches = {**getattr(self, "batches", {}), first: batch}
+                return held[first]
+            return super().submit(batch)
+
+    ex = Held({2: [err] * 3})
+    jobs = [Job((g, b), Batch.repeat(_square, [0.5], [1.0], range(s, s + 2)))
+            for g, b, s in ((0, 0, 0), (0, 1, 2), (1, 0, 4), (1, 1, 6))]
+    failed: list[tuple[tuple[int, int], RunFailed]] = []
+
+    def on_failed(key: tuple[int, int], exc: RunFailed) -> None:
+        failed.append((key, exc))
+        held[6].set_result(run_batch(ex.batches[6]))  # evaluation 1's batch finishes after
+
+    sink: MemorySink[tuple[int, int]] = MemorySink()
+    report = BatchRunner(ex, attempts=3).run(jobs, sink, on_failed=on_failed,
+                                             group=lambda key: key[0])
+    assert [(k, e.attempts, e.reason) for k, e in failed] == [((0, 1), 3, str(err))]
+    assert sorted(sink.outcomes) == [(1, 0), (1, 1)] and report.stored == 2
+    assert held[0].cancelled()  # evaluation 0's pending batch was dropped
+    assert ex.submits.count(6) == 1 and sink.attempts[(1, 1)] == 1
+    assert ex.submits.count(2) == 3
+    # evaluation 1's values in closed form: z² + θ + seed
+    assert [sink.outcomes[(1, b)].runs[i]["value"] for b in (0, 1) for i in (0, 1)] == \
+        [1.25 + s for s in (4, 5, 6, 7)]
+
+
 def test_a_lost_batch_is_resubmitted_without_counting():
     ex = Scripted({0: [BatchLost("broker restarted")] * 5})
     sink: MemorySink[int] = MemorySink()

@@ -260,19 +260,10 @@ class StudyRunner(threading.Thread):
                 status = "running"  # paused and resumed during the last evaluation: go on
             if status != "running":
                 return  # paused or cancelled (or failed by another hand)
-            if driver.batched:  # every untold request of the batch at once
-                if not driver.ask_batch():
-                    self.store.transition(self.study_id, ("running",), "completed")
-                    return
-                finished, best = self._evaluate_batch(spec, driver, objective, best)
-                if not finished:
-                    return
-                continue
-            req = driver.ask()
-            if req is None:
+            if not driver.ask_batch():  # sequential specs: a batch of one request
                 self.store.transition(self.study_id, ("running",), "completed")
                 return
-            finished, best = self._evaluate(spec, driver, objective, req, best)
+            finished, best = self._evaluate(spec, driver, objective, best)
             if not finished:
                 return
 
@@ -284,68 +275,14 @@ class StudyRunner(threading.Thread):
         scores = [score(spec, o.value, o.metrics, len(o.request.seeds)) for o in driver.history]
         return spec.best(scores, key=lambda v: v)
 
-    # -- one evaluation --------------------------------------------------------------------
+    # -- the evaluations of one batch (one request for sequential specs) -------------------
     def _evaluate(self, spec: StudySpec, driver: StudyDriver, objective: ObjectiveHandle,
-                  req: Request, best: float | None) -> tuple[bool, float | None]:
-        """Run, store and tell one request: ``(told, best value so far)``; ``told`` is false
-        when the runner was interrupted before the evaluation finished."""
-        batches = split_batches(req.seeds, spec.objective.batch_size)
-        opened = self.store.open_evaluation(
-            self.study_id, len(driver.history), req.outer, req.inner, req.kind, list(req.z),
-            list(req.theta), list(req.seeds), batches, owner=self.orch.owner, epoch=self.epoch)
-        if opened is None:  # the lease was lost: stop driving
-            return False, best
-        eval_id, rows = opened
-        results: dict[int, list[dict[str, float]]] = {
-            i: list(r.results or []) for i, r in rows.items() if r.status == "done"}
-        workers = {r.worker for r in rows.values() if r.status == "done" and r.worker}
-        offsets = np.cumsum([0] + [len(b) for b in batches]).tolist()
-        jobs = [Job(i, Batch.repeat(objective, req.z, req.theta, b))
-                for i, b in enumerate(batches) if i not in results]
-        error = None
-        try:
-            report = self.batch_runner.run(jobs, _StoreSink(self, eval_id, offsets, results,
-                                                            workers))
-        except RunFailed as exc:
-            error = str(exc)
-        else:
-            if report.interrupted:
-                return False, best
-        runs = [r for i in range(len(batches)) if i in results for r in results[i]]
-        value = None if error is not None else aggregate(runs)
-        metrics = summarize_runs(runs) if runs and error is None else None
-        told = driver.tell(req, value, value_variance(metrics, len(runs)), metrics)
-        best = spec.best([best, score(spec, value, metrics, len(runs))], key=lambda v: v)
-        solution = policy = None
-        if told.solution is not None:
-            solution = (told.solution.outer, list(told.solution.theta), list(told.solution.z))
-        if told.policy_version is not None and driver.policy is not None:
-            policy = (told.policy_version, driver.policy.artifact)
-        outcome = EvaluationOutcome(
-            value=value, status="failed" if error is not None else "done", error=error,
-            metrics=metrics,
-            workers=sorted(workers), checkpoint=told.checkpoint,
-            next_position=driver.position, best_value=best, solution=solution, policy=policy)
-        if not self.store.finish_evaluation(self.study_id, eval_id, outcome,
-                                            owner=self.orch.owner, epoch=self.epoch):
-            # the lease was lost (another orchestrator drives the study) or the evaluation was
-            # cancelled: nothing was written; stop driving
-            log.warning("study %s: evaluation %d not stored (lease lost or cancelled)",
-                        self.study_id, eval_id)
-            return False, best
-        if policy is not None and driver.policy is not None:
-            self.orch._published(self.study_id, driver.policy)
-        return True, best
-
-
-    # -- a batch of evaluations (parallel settings) -----------------------------------------
-    def _evaluate_batch(self, spec: StudySpec, driver: StudyDriver,
-                        objective: ObjectiveHandle, best: float | None
-                        ) -> tuple[bool, float | None]:
+                  best: float | None) -> tuple[bool, float | None]:
         """Open every untold request of the driver's batch, dispatch all their simulation
         batches at once (one :class:`BatchRunner` run, its window), and store and tell each
-        evaluation the moment its last batch is stored (the driver refits after the last).
-        ``(False, best)`` when interrupted or the lease was lost."""
+        evaluation the moment its last batch is stored (the driver refits after the last). A
+        batch that fails on every attempt fails its own evaluation only. ``(told, best value
+        so far)``; ``told`` is false when interrupted or the lease was lost."""
         states: list[_Open] = []
         base = len(driver.history)
         for i, req in enumerate(driver.untold):
@@ -368,30 +305,28 @@ class StudyRunner(threading.Thread):
             if i in told or state["lost"]:
                 return
             told.add(i)
-            ok, state["best"] = self._tell(spec, driver, states[i], error, state["best"],
-                                           seq=True)
-            if not ok:
+            ok, state["best"] = self._tell(spec, driver, states[i], error, state["best"])
+            if not ok:  # lease lost or study cancelled: nothing more of this batch is stored
                 state["lost"] = True
+                self.interrupt("evaluation not stored")
+
+        def failed(key: tuple[int, int], exc: RunFailed) -> None:
+            complete(key[0], error=str(RunFailed(key[1], exc.attempts, exc.reason)))
 
         for i, st in enumerate(states):  # every batch stored before a restart: tell it now
             if len(st.results) == len(st.batches):
                 complete(i)
-        sink = _BatchSink(self, states, complete)
-        while not state["lost"] and (todo := [
-                Job((i, b), Batch.repeat(objective, st.req.z, st.req.theta, seeds))
+        todo = [Job((i, b), Batch.repeat(objective, st.req.z, st.req.theta, seeds))
                 for i, st in enumerate(states) if i not in told
-                for b, seeds in enumerate(st.batches) if b not in st.results]):
-            try:
-                report = self.batch_runner.run(todo, sink)
-            except RunFailed as exc:
-                complete(exc.key[0], error=str(exc))  # type: ignore[index]
-                continue
-            if report.interrupted:
-                return False, state["best"]
+                for b, seeds in enumerate(st.batches) if b not in st.results]
+        report = self.batch_runner.run(todo, _BatchSink(self, states, complete),
+                                       on_failed=failed, group=lambda key: key[0])
+        if report.interrupted:
+            return False, state["best"]
         return not state["lost"], state["best"]
 
     def _tell(self, spec: StudySpec, driver: StudyDriver, st: _Open, error: str | None,
-              best: float | None, seq: bool = False) -> tuple[bool, float | None]:
+              best: float | None) -> tuple[bool, float | None]:
         """Tell the driver one finished evaluation and store it with the checkpoint, its
         solutions and policy in one transaction: ``(stored, best value so far)``."""
         req, batches, results = st.req, st.batches, st.results
@@ -409,7 +344,7 @@ class StudyRunner(threading.Thread):
             metrics=metrics, workers=sorted(st.workers), checkpoint=told.checkpoint,
             next_position=driver.position, best_value=best,
             solution=sols[-1] if sols else None, policy=policy,
-            more_solutions=tuple(sols[:-1]), seq=len(driver.history) - 1 if seq else None)
+            more_solutions=tuple(sols[:-1]), seq=len(driver.history) - 1)
         if not self.store.finish_evaluation(self.study_id, st.eval_id, outcome,
                                             owner=self.orch.owner, epoch=self.epoch):
             log.warning("study %s: evaluation %d not stored (lease lost or cancelled)",
@@ -458,31 +393,6 @@ class _BatchSink:
 
     def attempt_failed(self, key: tuple[int, int], attempt: int, reason: str) -> None:
         self.runner.store.batch_failed(self.states[key[0]].eval_id, key[1], reason)
-
-
-class _StoreSink:
-    """The batch runner's sink for one evaluation: the SQL store (attempts persist there, so a
-    restarted orchestrator continues a batch's count) plus what the runner thread tells."""
-
-    def __init__(self, runner: StudyRunner, eval_id: int, offsets: list[int],
-                 results: dict[int, list[dict[str, float]]], workers: set[str]) -> None:
-        self.runner, self.eval_id, self.offsets = runner, eval_id, offsets
-        self.results, self.workers = results, workers
-
-    def dispatched(self, key: int, counted: bool) -> int:
-        return self.runner.store.mark_dispatched(self.eval_id, key, counted=counted)
-
-    def stored(self, key: int, outcome: BatchOutcome) -> None:
-        r = self.runner
-        r.store.store_batch_result(r.study_id, self.eval_id, key, outcome.runs, outcome.worker,
-                                   outcome.seconds, self.offsets[key], owner=r.orch.owner,
-                                   epoch=r.epoch)
-        r.orch._observe_batch(outcome.seconds)
-        self.results[key] = list(outcome.runs)
-        self.workers.add(outcome.worker)
-
-    def attempt_failed(self, key: int, attempt: int, reason: str) -> None:
-        self.runner.store.batch_failed(self.eval_id, key, reason)
 
 
 class Orchestrator:
