@@ -570,12 +570,7 @@ class StudyDriver:
             if self._restored is not None:
                 sol = self._restored[j]
             else:
-                z_star = self._solve_inner(j, theta)
-                z_var = None
-                if self.spec.solution_model.noise == "argmax_spread":
-                    z_var = tuple(map(float, self.surrogate.argmax_spread(
-                        theta, j, seed=derive(self.spec.seed, "z-star-spread", j))))
-                sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)), z_var)
+                sol = self._new_solution(j, theta)
             new.append(sol)
         for sol in new:
             self.solutions.append(sol)
@@ -626,15 +621,7 @@ class StudyDriver:
         j = self._outer
         theta = self._theta
         assert theta is not None
-        if restored is None:
-            z_star = self._solve_inner(j, theta)
-            z_var = None
-            if self.spec.solution_model.noise == "argmax_spread":
-                z_var = tuple(map(float, self.surrogate.argmax_spread(
-                    theta, j, seed=derive(self.spec.seed, "z-star-spread", j))))
-            sol = Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)), z_var)
-        else:
-            sol = restored
+        sol = self._new_solution(j, theta) if restored is None else restored
         self.solutions.append(sol)
         self.solution_model.add(theta, np.array(sol.z),
                                 None if sol.z_var is None else np.array(sol.z_var))
@@ -645,6 +632,17 @@ class StudyDriver:
         self._inner = 0
         self._theta = None
         return sol
+
+    def _new_solution(self, j: int, theta: np.ndarray) -> Solution:
+        """Context ``j``'s z* and, with ``solution_model.noise: argmax_spread``, its spread
+        (constraint-aware: the spread of the feasible optimum)."""
+        z_star = self._solve_inner(j, theta)
+        z_var = None
+        if self.spec.solution_model.noise == "argmax_spread":
+            z_var = tuple(map(float, self.surrogate.argmax_spread(
+                theta, j, seed=derive(self.spec.seed, "z-star-spread", j),
+                constraints=list(self.constraints.values()))))
+        return Solution(j, tuple(map(float, theta)), tuple(map(float, z_star)), z_var)
 
     def _solve_inner(self, j: int, theta: np.ndarray) -> np.ndarray:
         if self.surrogate.n == 0:

@@ -238,8 +238,8 @@ class SolutionModelSpec(_Model):
     outputs: Literal["icm", "independent"] = "icm"
     #: ``learned``: one noise variance per output, fitted; ``argmax_spread``: each solution's
     #: own noise, the spread of ``argmax_z`` over posterior draws of GP_o at its context, so
-    #: that a context where z* is not identifiable does not drag the policy (needs independent
-    #: outputs or one variable)
+    #: that a context where z* is not identifiable does not drag the policy (with constraints:
+    #: the spread of the feasible optimum; needs independent outputs or one variable)
     noise: Literal["learned", "argmax_spread"] = "learned"
     dkl_steps: Annotated[int, Field(ge=1, le=20_000)] = 300
     dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01

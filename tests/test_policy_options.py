@@ -394,6 +394,32 @@ def test_argmax_spread_is_small_where_z_star_is_pinned_and_large_where_flat():
     np.testing.assert_array_equal(s.argmax_spread(np.array([1.8]), 1, seed=3), flat)
 
 
+def test_constrained_argmax_spread_is_the_spread_of_the_feasible_optimum():
+    """f(z) = −(z − 0.5)² in both contexts, with a constraint modelled by its own GP. At
+    θ = 0.2 only z <= 0 is feasible: the feasible optimum is pinned at the boundary z = 0. At
+    θ = 1.8 the feasible set is z <= −0.5 or z >= 1.5, where f is equal: the feasible optimum
+    jumps between the two, unit coordinates 1/6 and 5/6, a variance near 1/9, while the
+    unconstrained argmax stays pinned at the peak."""
+    from ctxcore.models.surrogate import ConstraintModel
+
+    s, g = Surrogate(VARS, CTX), Surrogate(VARS, CTX)
+    rng = np.random.default_rng(2)
+    for z in np.linspace(-1, 2, 16):
+        for j, theta in enumerate((0.2, 1.8)):
+            s.add(np.array([z]), np.array([theta]), -(z - 0.5) ** 2 + 0.01 * rng.normal(), j)
+            slack = z if j == 0 else 1.0 - abs(z - 0.5)  # feasible where <= 0
+            g.add(np.array([z]), np.array([theta]), slack + 0.01 * rng.normal(), j)
+    s.fit(seed=0)
+    g.fit(seed=0)
+    c = [ConstraintModel(g, "<=", 0.0)]
+    assert s.argmax_spread(np.array([1.8]), 1, seed=3)[0] < 1e-3
+    assert s.argmax_spread(np.array([0.2]), 0, seed=3, constraints=c)[0] < 1e-3
+    jumping = s.argmax_spread(np.array([1.8]), 1, seed=3, constraints=c)[0]
+    assert 0.07 < jumping < 0.12  # both branches drawn (1/9 if half and half)
+    np.testing.assert_array_equal(
+        s.argmax_spread(np.array([1.8]), 1, seed=3, constraints=c), [jumping])
+
+
 def test_solution_noise_discounts_an_unidentifiable_solution():
     """GP_s with per-solution noise: a z* given a large variance barely moves the policy, and
     the numpy policy equals the torch posterior."""

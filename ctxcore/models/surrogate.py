@@ -353,23 +353,40 @@ class Surrogate(HyperparameterBacked):
         return out
 
     def argmax_spread(self, theta: np.ndarray, outer: int, seed: int, samples: int = 64,
-                      candidates: int = 256) -> np.ndarray:
+                      candidates: int = 256,
+                      constraints: Sequence[ConstraintModel] = ()) -> np.ndarray:
         """How well the data pin down ``z*(θ)``: the variance, per variable in the unit cube,
         of ``argmax_z`` of ``samples`` joint posterior draws of ``GP_o(·, θ)`` over the
         evaluated z of outer iteration ``outer`` and ``candidates`` Sobol points.
 
         Near 0 where every draw peaks at the same z; of the order of 1/12 (a uniform argmax)
         where the objective is flat in z at θ and ``z*`` is not identifiable.
+
+        With ``constraints`` each draw's argmax is taken over the candidates its draws of the
+        constraint GPs (independent of the target's, as the models are) find feasible, and is
+        the least infeasible candidate of the draw when none is: the spread of the constrained
+        ``z*``, large where the feasible optimum jumps between distant z from draw to draw.
         """
         t_unit = self.contexts.to_unit(theta)
         own = [self.X[i][: self.dz] for i, o in enumerate(self.outer) if o == outer]
         cand = np.vstack([np.array(own).reshape(-1, self.dz),
                           sobol(self.dz, candidates, seed)])
-        X = np.hstack([cand, np.broadcast_to(t_unit, (len(cand), self.contexts.dim))])
+        X = torch.tensor(np.hstack([cand, np.broadcast_to(t_unit, (len(cand),
+                                                                   self.contexts.dim))]),
+                         dtype=DTYPE)
+        shape = torch.Size([samples])
         with torch.no_grad(), exact(), torch_seed(seed):
-            draws = self.model.posterior(torch.tensor(X, dtype=DTYPE)).rsample(
-                torch.Size([samples]))[..., 0]  # samples x candidates
-        best = cand[draws.argmax(dim=-1).numpy()]  # samples x d_z
+            draws = self.model.posterior(X).rsample(shape)[..., 0]  # samples x candidates
+            # the largest slack of each (draw, candidate) over the constraints; <= 0: feasible
+            slack = torch.stack([c.slack(c.surrogate.model.posterior(X).rsample(shape)[..., 0])
+                                 for c in constraints]).amax(dim=0) if constraints else None
+        if slack is None:
+            pick = draws.argmax(dim=-1)
+        else:
+            feasible = slack <= 0
+            masked = draws.masked_fill(~feasible, -torch.inf).argmax(dim=-1)
+            pick = torch.where(feasible.any(dim=-1), masked, slack.argmin(dim=-1))
+        best = cand[pick.numpy()]  # samples x d_z
         return best.var(axis=0)
 
     def predict(self, z: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
