@@ -4,7 +4,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install browser demo demo-synthetic test lint bench clean
+.PHONY: install browser demo demo-synthetic test lint bench clean screenshots
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
@@ -36,6 +36,11 @@ demo-synthetic: install
 
 test: install browser
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The README's dashboard screenshots, taken by the browser tests (a plain test run keeps them
+# in a temporary directory).
+screenshots: install browser
+	CTX_SCREENSHOTS=docs/screenshots $(PY) -m pytest tests/test_dashboard.py
 
 lint: install
 	$(VENV)/bin/ruff check .

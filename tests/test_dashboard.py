@@ -5,7 +5,9 @@ One uvicorn server (SQLite, batches in the orchestrator thread, a write token) r
 ``long`` (many inner iterations: still running when the test presses pause). Chromium is
 Debian's ``/usr/bin/chromium`` (``CTX_TEST_CHROMIUM`` names another) driven by Playwright, never
 a browser Playwright downloads; under ``CI=true`` a missing browser or Playwright FAILS the
-browser tests, elsewhere they are skipped. Screenshots go to ``docs/screenshots/``.
+browser tests, elsewhere they are skipped. Screenshots go to ``$CTX_SCREENSHOTS`` when set
+(``CTX_SCREENSHOTS=docs/screenshots`` refreshes the README's), else to a temporary directory, so
+that a test run leaves the working tree clean.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import json
 import os
 import re
 import sqlite3
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -24,7 +27,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
-from service_fixtures import ROOT, fail_or_skip, free_port
+from service_fixtures import fail_or_skip, free_port
 
 from ctxcore.policy import Policy
 from services.api.dashboard import STATIC_DIR, STATIC_FILES
@@ -37,7 +40,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-sync"]
 TOKEN = "dash-secret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-SCREENSHOTS = ROOT / "docs" / "screenshots"
+SCREENSHOTS = Path(os.environ["CTX_SCREENSHOTS"]).resolve() if os.environ.get("CTX_SCREENSHOTS") \
+    else Path(tempfile.gettempdir()) / "ctx-screenshots"
 VIEWPORT = {"width": 1280, "height": 800}
 
 DONE_SPEC = {
