@@ -107,14 +107,17 @@ class Solution:
 class TellResult:
     """What a tell changed: a finished inner loop yields a solution and a new policy version."""
 
-    solution: Solution | None = None
     policy_version: int | None = None
     checkpoint: dict[str, Any] = field(default_factory=dict)
-    #: every inner loop this tell finished (a batch may finish several; ``solution`` is the
-    #: last of them)
+    #: every inner loop this tell finished (a batch may finish several)
     solutions: tuple[Solution, ...] = ()
     #: False while a batch still has requests to tell (nothing was refitted)
     batch_complete: bool = True
+
+    @property
+    def solution(self) -> Solution | None:
+        """The last inner loop this tell finished, if any."""
+        return self.solutions[-1] if self.solutions else None
 
 
 def batch_schedule(spec: StudySpec) -> list[list[tuple[int, int]]]:
@@ -486,8 +489,7 @@ class StudyDriver:
         solution = None
         if self._inner >= self.inner_total(self._outer):
             solution = self._finish_outer(restored=None)
-        return TellResult(solution=solution,
-                          policy_version=self.policy_version if solution else None,
+        return TellResult(policy_version=self.policy_version if solution else None,
                           checkpoint=self.checkpoint(),
                           solutions=() if solution is None else (solution,))
 
@@ -583,8 +585,7 @@ class StudyDriver:
         self._batch_index += 1
         self._batch = None
         self._told = {}
-        return TellResult(solution=new[-1] if new else None,
-                          policy_version=self.policy_version if new else None,
+        return TellResult(policy_version=self.policy_version if new else None,
                           checkpoint=self.checkpoint(), solutions=tuple(new))
 
     def _describe_pending(self) -> str:
