@@ -103,6 +103,17 @@ class RunFailed(CtxError):
         self.reason = reason
 
 
+def by_request(key: tuple[int, int]) -> int:
+    """The failure group of a job keyed ``(request, batch)``: a batch that fails on every
+    attempt fails its own request only (``BatchRunner.run(..., group=by_request)``)."""
+    return key[0]
+
+
+def request_failure(key: tuple[int, int], exc: RunFailed) -> str:
+    """The reason stored for that request: the failure named by the batch's index within it."""
+    return str(RunFailed(key[1], exc.attempts, exc.reason))
+
+
 @dataclass
 class RunReport:
     """What :meth:`BatchRunner.run` did: jobs stored by this call, and whether it was stopped."""

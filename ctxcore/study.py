@@ -25,7 +25,7 @@ from ctxcore.models.surrogate import Surrogate
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.outcomes import score
 from ctxcore.policy import Policy
-from ctxcore.runner import BatchRunner, Job, MemorySink, RunFailed
+from ctxcore.runner import BatchRunner, Job, MemorySink, RunFailed, by_request, request_failure
 from ctxcore.spec import StudySpec
 
 
@@ -126,14 +126,13 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
                           time.perf_counter() - t0), i)
 
     def failed(key: tuple[int, int], exc: RunFailed) -> None:
-        reason = str(RunFailed(key[1], exc.attempts, exc.reason))  # names the batch index
-        finish(Evaluation(requests[key[0]], None, [], "failed", reason,
+        finish(Evaluation(requests[key[0]], None, [], "failed", request_failure(key, exc),
                           time.perf_counter() - t0), key[0])
 
     sink = _RequestsSink([len(b) for b in splits], complete)
     jobs = [Job((i, b), Batch.repeat(objective, r.z, r.theta, seeds))
             for i, r in enumerate(requests) for b, seeds in enumerate(splits[i])]
-    runner.run(jobs, sink, on_failed=failed, group=lambda key: key[0])
+    runner.run(jobs, sink, on_failed=failed, group=by_request)
     return [done[i] for i in range(len(requests))]
 
 

@@ -44,7 +44,7 @@ from ctxcore.executors import (
 from ctxcore.objectives.registry import ObjectiveHandle
 from ctxcore.outcomes import score
 from ctxcore.policy import Policy
-from ctxcore.runner import BatchRunner, Job, RunFailed
+from ctxcore.runner import BatchRunner, Job, RunFailed, by_request, request_failure
 from ctxcore.spec import StudySpec
 from services.api.errors import failure_message
 from services.api.models import ACTIVE_STATUSES
@@ -311,7 +311,7 @@ class StudyRunner(threading.Thread):
                 self.interrupt("evaluation not stored")
 
         def failed(key: tuple[int, int], exc: RunFailed) -> None:
-            complete(key[0], error=str(RunFailed(key[1], exc.attempts, exc.reason)))
+            complete(key[0], error=request_failure(key, exc))
 
         for i, st in enumerate(states):  # every batch stored before a restart: tell it now
             if len(st.results) == len(st.batches):
@@ -320,7 +320,7 @@ class StudyRunner(threading.Thread):
                 for i, st in enumerate(states) if i not in told
                 for b, seeds in enumerate(st.batches) if b not in st.results]
         report = self.batch_runner.run(todo, _BatchSink(self, states, complete),
-                                       on_failed=failed, group=lambda key: key[0])
+                                       on_failed=failed, group=by_request)
         if report.interrupted:
             return False, state["best"]
         return not state["lost"], state["best"]
