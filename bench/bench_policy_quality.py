@@ -18,6 +18,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite objectives  # the other objectives
     python bench/bench_policy_quality.py run --suite ablation    # more single changes
     python bench/bench_policy_quality.py run --suite large       # the 20 x 10 budget
+    python bench/bench_policy_quality.py run --suite refit       # surrogate.refit_every: 3
     python bench/bench_policy_quality.py report
 """
 
@@ -67,6 +68,9 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
                                               "noise": "argmax_spread"}},
     "cgp_ucb": {"inner": {"beta_schedule": "cgp_ucb", "returns": "best_evaluated_mean"},
                 "solution_model": {"outputs": "independent"}},
+    # the paper's settings with GP_o's hyperparameters refitted at every third inner step
+    # (and each context's last); conditioned on every value in between
+    "refit3": {"surrogate": {"refit_every": 3}},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -85,6 +89,10 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
                    for c in ("paper", "independent", "qlognei", "independent_spread")],
     "ablation": [(o, "10x8", c) for o in OBJECTIVES
                  for c in ("best_evaluated_mean", "cgp_ucb", "best_observed", "new")],
+    # the refit schedule at the larger budget, where the surrogate holds the most points
+    "refit": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
+                                       "synthetic.discontinuous")
+              for c in ("paper", "refit3")],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "independent", "qlognei")],

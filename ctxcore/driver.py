@@ -466,8 +466,9 @@ class StudyDriver:
         point is skipped, never fed to the surrogate), the variance of that value (the
         variance of a mean over runs; required with ``surrogate.noise: known``) and the runs'
         summary ``metrics`` (required when ``objective.outcomes`` are modelled). Refits every
-        GP of the inner loop; at the end of an inner loop computes ``z*``, refits ``GP_s`` and
-        publishes a new policy.
+        GP of the inner loop (its hyperparameters at the steps ``surrogate.refit_every``
+        names; between them the new value is conditioned on); at the end of an inner loop
+        computes ``z*``, refits ``GP_s`` and publishes a new policy.
 
         With ``parallel`` settings any request of the current batch may be told, in any
         order; the data are applied in the batch's order and every model refitted once, when
@@ -480,12 +481,8 @@ class StudyDriver:
                 f"awaits {self._describe_pending()}")
         self._check_value(value, variance)
         self._record(request, value, variance, metrics)
-        if value is not None:
-            self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", request.outer,
-                                      request.inner))
-            for name, c in self.constraints.items():
-                c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", request.outer,
-                                       request.inner))
+        if value is not None and self._refit_due([request]):
+            self._refit(request)
         solution = None
         if self._inner >= self.inner_total(self._outer):
             solution = self._finish_outer(restored=None)
@@ -559,12 +556,9 @@ class StudyDriver:
             for (y, var), c in zip(others, self.constraints.values(), strict=True):
                 c.surrogate.add(z, theta, y, req.outer,
                                 yvar=var if c.surrogate.noise == "known" else None)
-        if last_told is not None and self._fitting:
-            self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", last_told.outer,
-                                      last_told.inner))
-            for name, c in self.constraints.items():
-                c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", last_told.outer,
-                                       last_told.inner))
+        told = [r for r in self._batch if self._told[(r.outer, r.inner)][0] is not None]
+        if last_told is not None and self._fitting and self._refit_due(told):
+            self._refit(last_told)
         finished = [j for j in sorted(self._thetas) if self._counts[j] >= self.inner_total(j)]
         new: list[Solution] = []
         for j in finished:
@@ -587,6 +581,24 @@ class StudyDriver:
         self._told = {}
         return TellResult(policy_version=self.policy_version if new else None,
                           checkpoint=self.checkpoint(), solutions=tuple(new))
+
+    def _refit_due(self, told: list[Request]) -> bool:
+        """Whether the values just told (each with a value) refit GP_o's hyperparameters:
+        always before its first fit, then at every ``surrogate.refit_every``-th inner step of a
+        context and at its last. A function of the told positions alone, so a restored study
+        refits where the uninterrupted one did."""
+        every = self.spec.surrogate.refit_every
+        if every == 1 or self.surrogate.params is None:
+            return True
+        return any((r.inner + 1) % every == 0 or r.inner + 1 >= self.inner_total(r.outer)
+                   for r in told)
+
+    def _refit(self, last: Request) -> None:
+        """Refit GP_o and the outcomes' GPs, warm-started, seeded by the last told position."""
+        self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", last.outer, last.inner))
+        for name, c in self.constraints.items():
+            c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", last.outer,
+                                   last.inner))
 
     def _describe_pending(self) -> str:
         if self._pending is None:

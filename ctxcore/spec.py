@@ -25,6 +25,7 @@ MAX_OUTER_ITERATIONS = 500
 MAX_INNER_ITERATIONS = 500
 MAX_SIMULATIONS = 100_000
 MAX_SURROGATE_POINTS = 5_000
+MAX_REFIT_EVERY = 100
 #: Upper limits of ``parallel``: inner loops run at once, points per inner step.
 MAX_PARALLEL_CONTEXTS = 64
 MAX_INNER_BATCH = 32
@@ -227,6 +228,11 @@ class SurrogateSpec(_Model):
     #: evaluation's own variance of the mean, ``sd²/simulations`` over its runs, given to the GP
     #: as fixed heteroscedastic noise (needs ``objective.simulations >= 2``).
     noise: Literal["learned", "known"] = "learned"
+    #: refit the hyperparameters (warm-started) at every ``refit_every``-th inner step of a
+    #: context and at its last step; between refits each new value is conditioned on with the
+    #: last fitted hyperparameters (the exact posterior, no marginal-likelihood fit). ``1``
+    #: refits after every value, as the paper does. Applies to the outcomes' GPs too.
+    refit_every: Annotated[int, Field(ge=1, le=MAX_REFIT_EVERY)] = 1
 
 
 class SolutionModelSpec(_Model):

@@ -115,6 +115,64 @@ def test_known_noise_study_restores_and_refuses_a_missing_variance():
     assert run_study(sp).policy.to_json() == driver.policy.to_json()
 
 
+# -- refit schedule -------------------------------------------------------------------------
+def test_refit_every_fits_at_its_steps_and_conditions_on_every_value_between():
+    """``surrogate.refit_every: 3``: the hyperparameters change only at the first fit, at every
+    third inner step and at each context's last step; after every other tell they stay as they
+    were and the posterior is still the closed form over all the data told so far (eq. 1)."""
+    sp = spec(surrogate={"noise": "known", "refit_every": 3},
+              outer={"iterations": 3, "initial": 2}, inner={"iterations": 5, "initial": 3})
+    f = get("synthetic.quadratic1d").objective()
+    driver, refits, steps = StudyDriver(sp), [], []
+    Xs = np.random.default_rng(2).random((5, 2))
+    while (req := driver.ask()) is not None:
+        runs = [f(np.array(req.z), np.array(req.theta), s) for s in req.seeds]
+        before = driver.surrogate.params
+        driver.tell(req, aggregate(runs), value_variance(summarize_runs(runs), len(runs)))
+        steps.append((req.outer, req.inner))
+        refits.append(driver.surrogate.params is not before)
+        s = driver.surrogate
+        if s.n < 3:  # the closed form standardizes with the sample sd
+            continue
+        mu, var = closed_form_posterior(s, np.array(s.yvar), Xs)
+        mean, variance = s.predict(VARS.from_unit(Xs[:, :1]), CTX.from_unit(Xs[:, 1:]))
+        np.testing.assert_allclose(mean, mu, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(variance, var, rtol=1e-6, atol=1e-12)
+    # context 0: 3 Sobol + 5 UCB steps (inner 0..7), the others 5 UCB steps (inner 0..4)
+    expected = [(0, 0), (0, 2), (0, 5), (0, 7), (1, 2), (1, 4), (2, 2), (2, 4)]
+    assert [p for p, r in zip(steps, refits, strict=True) if r] == expected
+    assert len(steps) == 18
+
+
+def test_refit_every_study_restores_exactly_sequential_and_batched():
+    """Cut between two refits, a study restored by replay or from its checkpoint asks what the
+    uninterrupted one asked, with one request at a time and with batches."""
+    f = get("synthetic.quadratic1d").objective()
+    for over in ({}, {"parallel": {"contexts": 2, "inner_batch": 2}}):
+        sp = spec(surrogate={"refit_every": 2}, outer={"iterations": 4, "initial": 2},
+                  inner={"iterations": 4, "initial": 3}, **over)
+        full = StudyDriver(sp)
+        told: list[Observation] = []
+        cut = None
+        while batch := full.ask_batch():
+            for req in batch:
+                value = aggregate([f(np.array(req.z), np.array(req.theta), s)
+                                   for s in req.seeds])
+                full.tell(req, value)
+                told.append(Observation(req, value))
+                if len(told) == 10:
+                    cut = full.checkpoint()
+        assert cut is not None
+        for d in (StudyDriver.restore(sp, told[:10]), StudyDriver.restore(sp, told[:10], cut)):
+            rest = []
+            while d.ask_batch():
+                for req in d.untold:  # a cut inside a batch leaves part of it to tell
+                    rest.append(req)
+                    d.tell(req, next(o.value for o in told if o.request == req))
+            assert rest == [o.request for o in told[10:]]
+            assert d.policy.to_json() == full.policy.to_json()
+
+
 # -- recommendation rules -------------------------------------------------------------------
 def test_best_evaluated_mean_avoids_the_lucky_outlier():
     """Evaluations of f(z) = −(z − 0.5)² whose runs agree (variance 1e-4), and one at z = 2
@@ -289,6 +347,8 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
     ({"solution_model": {"outputs": "lmc2"}}, "solution_model.outputs"),
     ({"solution_model": {"noise": "argmax_spread", "kernel": "dkl"}},
      "solution_model.noise"),
+    ({"surrogate": {"refit_every": 0}}, "surrogate.refit_every"),
+    ({"surrogate": {"refit_every": 101}}, "surrogate.refit_every"),
 ])
 def test_bad_option_combinations_name_the_field(over, field):
     d = {"name": "t", "objective": {"name": "synthetic.quadratic1d", "simulations": 3},
