@@ -540,7 +540,7 @@ class StudyDriver:
         finish the inner loops it completes and refit GP_s once."""
         assert self._batch is not None
         known = self.spec.surrogate.noise == "known"
-        last_told = None
+        told: list[Request] = []  # the requests with a value, in the batch's order
         for req in self._batch:
             value, _, _, targets = self._told[(req.outer, req.inner)]
             if req.kind == "sobol":
@@ -548,7 +548,7 @@ class StudyDriver:
             self._counts[req.outer] += 1
             if value is None:
                 continue
-            last_told = req
+            told.append(req)
             target, others = targets
             z, theta = np.array(req.z), np.array(req.theta)
             self.surrogate.add(z, theta, self.spec.sign * target[0], req.outer,
@@ -556,9 +556,8 @@ class StudyDriver:
             for (y, var), c in zip(others, self.constraints.values(), strict=True):
                 c.surrogate.add(z, theta, y, req.outer,
                                 yvar=var if c.surrogate.noise == "known" else None)
-        told = [r for r in self._batch if self._told[(r.outer, r.inner)][0] is not None]
-        if last_told is not None and self._fitting and self._refit_due(told):
-            self._refit(last_told)
+        if told and self._fitting and self._refit_due(told):
+            self._refit(told[-1])
         finished = [j for j in sorted(self._thetas) if self._counts[j] >= self.inner_total(j)]
         new: list[Solution] = []
         for j in finished:
