@@ -33,7 +33,7 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import write_result  # noqa: E402
+from bench.common import apply_sets, write_result  # noqa: E402
 
 PRESETS = {"paper": ROOT / "examples" / "paper.yaml",
            "constrained": ROOT / "examples" / "cav.yaml"}
@@ -62,13 +62,8 @@ def spec_file(preset: str, seed: int, args: argparse.Namespace, out: Path) -> Pa
         d["objective"]["constraints"] = args.constraint
     if preset == "constrained" and args.delta is not None:
         d["inner"]["delta"] = args.delta
-    for item in args.set if preset == "constrained" else []:
-        key, _, value = item.partition("=")
-        *path, last = key.split(".")
-        node = d
-        for part in path:
-            node = node.setdefault(part, {})
-        node[last] = yaml.safe_load(value)
+    if preset == "constrained":
+        apply_sets(d, args.set)
     path = out / f"{preset}-s{seed}.yaml"
     path.write_text(yaml.safe_dump(d, sort_keys=False))
     return path

@@ -25,27 +25,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import ROOT, write_result  # noqa: E402
+from bench.common import ROOT, apply_sets, write_result  # noqa: E402
 from ctxcore.driver import StudyDriver  # noqa: E402
 from ctxcore.models.surrogate import Surrogate  # noqa: E402
 from ctxcore.spec import StudySpec  # noqa: E402
-
-
-def with_overrides(spec: StudySpec, sets: list[str]) -> StudySpec:
-    """``spec`` with ``section.field=YAML`` overrides, validated again."""
-    d = spec.model_dump()
-    for item in sets:
-        key, _, value = item.partition("=")
-        section, _, name = key.partition(".")
-        if not name or section not in d or not isinstance(d[section], dict):
-            raise SystemExit(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. "
-                             "surrogate.refit_every=3")
-        d[section][name] = yaml.safe_load(value)
-    return StudySpec.model_validate(d)
 
 
 def cumulative(stats: pstats.Stats, suffix: str) -> tuple[int, float]:
@@ -69,7 +55,8 @@ def main() -> None:
     ap.add_argument("--name", default="model_work", help="bench/results/NAME.json")
     args = ap.parse_args()
 
-    spec = with_overrides(StudySpec.from_yaml(args.spec), args.set)
+    spec = StudySpec.model_validate(apply_sets(StudySpec.from_yaml(args.spec).model_dump(),
+                                                args.set))
     ref = Surrogate.from_dict(json.loads(Path(args.values).read_text()))
     rng = np.random.default_rng(0)
     driver = StudyDriver(spec)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -80,6 +81,19 @@ def time_calls(fn: Callable[[], object], n: int, warmup: int = 10) -> list[float
         fn()
         out.append(time.perf_counter() - t0)
     return out
+
+
+def apply_sets(d: dict[str, Any], items: list[str]) -> dict[str, Any]:
+    """Set ``KEY=YAML`` items (``KEY`` a dotted path, e.g. ``surrogate.refit_every=3``) in the
+    spec dict ``d``, creating sections as needed; returns ``d``. Validation is the spec's."""
+    for item in items:
+        key, _, value = item.partition("=")
+        *path, last = key.split(".")
+        node = d
+        for part in path:
+            node = node.setdefault(part, {})
+        node[last] = yaml.safe_load(value)
+    return d
 
 
 def write_result(name: str, figures: dict[str, Any], command: str | None = None) -> Path:
