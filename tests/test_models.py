@@ -223,3 +223,94 @@ def test_dkl_fit_is_seeded_and_warm_started():
     assert any(not np.array_equal(np.asarray(cold_start[k]), np.asarray(pa[k])) for k in pa)
     # and it goes on from there: 60 more Adam steps on the same likelihood change the params
     assert any(not np.array_equal(np.asarray(warm_end[k]), np.asarray(pa[k])) for k in pa)
+
+
+def _mll_pair(model):
+    """(value, gradients) of GPyTorch's exact MLL and of ours on one model in train mode."""
+    import gpytorch
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    from ctxcore.models.common import CholeskyMarginalLogLikelihood, exact
+
+    out = []
+    with exact(), gpytorch.settings.debug(False):
+        model.train()
+        for cls in (ExactMarginalLogLikelihood, CholeskyMarginalLogLikelihood):
+            mll = cls(model.likelihood, model)
+            model.zero_grad()
+            X = model.train_inputs[0]
+            value = mll(model(X), model.train_targets, X).sum()
+            value.backward()
+            out.append((value.item(), {k: p.grad.clone() for k, p in model.named_parameters()}))
+    model.eval()
+    return out
+
+
+@pytest.mark.parametrize("case", ["learned", "known", "batched"])
+def test_cholesky_mll_equals_gpytorch_and_closed_form(case):
+    """Our likelihood's value is eq. (2) computed in numpy plus the priors, and its gradients
+    are GPyTorch's autograd ones, for learned and known noise and for a batch of outputs."""
+    from botorch.models import SingleTaskGP
+
+    from ctxcore.models.common import float64
+
+    rng = np.random.default_rng(3)
+    n = 40
+    X = torch.tensor(rng.random((n, 3)), dtype=DTYPE)
+    f = torch.sin(4 * X[:, :1]) + X[:, 1:2] ** 2
+    Y = f if case != "batched" else torch.cat([f, torch.cos(3 * X[:, 2:3])], -1)
+    Y = Y + 0.05 * torch.tensor(rng.standard_normal(Y.shape), dtype=DTYPE)
+    Yvar = torch.full_like(Y, 0.01) if case == "known" else None
+    with float64():
+        model = SingleTaskGP(X, Y, train_Yvar=Yvar)
+    theirs, ours = _mll_pair(model)
+    assert ours[0] == pytest.approx(theirs[0], rel=1e-12)
+    for k in theirs[1]:
+        np.testing.assert_allclose(ours[1][k].numpy(), theirs[1][k].numpy(),
+                                   rtol=1e-9, atol=1e-12, err_msg=k)
+
+    # the Gaussian term by hand: log N(y; m, K + σ²I) per output, mean over the n points
+    with torch.no_grad(), float64():
+        model.train()
+        Xt = model.train_inputs[0]
+        dist = model.likelihood(model(Xt), Xt)
+        K = dist.covariance_matrix.numpy().reshape(-1, n, n)
+        r = (model.train_targets - dist.mean).numpy().reshape(-1, n)
+        model.eval()
+    gauss = 0.0
+    for Kb, rb in zip(K, r, strict=True):
+        sign, logdet = np.linalg.slogdet(Kb)
+        assert sign > 0
+        gauss += -0.5 * rb @ np.linalg.solve(Kb, rb) - 0.5 * logdet - 0.5 * n * np.log(2 * np.pi)
+    priors = sum(float(prior.log_prob(closure(module)).sum())
+                 for _, module, prior, closure, _ in model.named_priors())
+    # the priors are summed over the batch, as the outputs' likelihoods are
+    assert ours[0] == pytest.approx((gauss + priors) / n, rel=1e-10)
+
+
+def test_fit_with_our_likelihood_reaches_gpytorchs_optimum():
+    """Same data, same start: L-BFGS-B on our likelihood ends where it ends on GPyTorch's."""
+    import warnings
+
+    from botorch.fit import fit_gpytorch_mll
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    from ctxcore.models.common import exact, fit_exact, set_params
+
+    s = fitted_surrogate(n=60, seed=2)
+    s.params = None  # both fits start from the default initialization
+    ours = s._build(init_seed=0)
+    theirs = s._build(init_seed=0)
+    start = get_params(ours)
+    set_params(theirs, start)
+    fit_exact(ours, seed=0)
+    with exact(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit_gpytorch_mll(ExactMarginalLogLikelihood(theirs.likelihood, theirs),
+                         optimizer_kwargs={"options": {"maxiter": 200}})
+    a, b = get_params(ours), get_params(theirs)
+    assert any(not np.allclose(a[k], start[k], rtol=1e-2) for k in a)  # it did move
+    # equal up to L-BFGS-B's stopping tolerance, and so are the likelihoods reached
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    assert _mll_pair(ours)[0][0] == pytest.approx(_mll_pair(theirs)[0][0], rel=1e-7)

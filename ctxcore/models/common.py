@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -14,7 +15,9 @@ import torch
 from botorch.exceptions.warnings import OptimizationWarning
 from botorch.fit import fit_gpytorch_mll
 from botorch.optim.fit import fit_gpytorch_mll_torch
+from gpytorch.distributions import MultitaskMultivariateNormal, MultivariateNormal
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.warnings import NumericalWarning
 
 from ctxcore.config import settings
@@ -89,13 +92,61 @@ def set_params(model: torch.nn.Module, params: Params) -> None:
             p.copy_(torch.as_tensor(params[name], dtype=p.dtype))
 
 
+class _GaussianLogDensity(torch.autograd.Function):
+    """``log N(r; 0, K)`` for dense ``K`` (batched over leading dims) with the closed-form
+    gradients ``∂/∂K = ½(αα^T − K^{-1})`` and ``∂/∂r = −α``, ``α = K^{-1} r``.
+
+    Written by hand because no library offers it: GPyTorch's exact path differentiates through
+    ``torch.linalg.cholesky`` and the triangular solves, whose backward costs two more n × n
+    triangular solves plus copies; at n = 600 (the paper study's GP_o) that made one
+    likelihood evaluation 100 ms against 56 ms here (``tests/test_models.py`` checks the value
+    and the gradients against GPyTorch's). The factorization is linear_operator's
+    ``psd_safe_cholesky``, the one GPyTorch uses, jitter on failure included.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, r: torch.Tensor, K: torch.Tensor) -> torch.Tensor:  # noqa: N803
+        L = psd_safe_cholesky(K)  # noqa: N806
+        alpha = torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
+        ctx.save_for_backward(L, alpha)
+        half_logdet = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        return -0.5 * (r * alpha).sum(-1) - half_logdet - 0.5 * r.shape[-1] * math.log(2 * math.pi)
+
+    @staticmethod
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        L, alpha = ctx.saved_tensors  # noqa: N806
+        g_k = g[..., None, None]
+        grad_K = 0.5 * g_k * (alpha.unsqueeze(-1) * alpha.unsqueeze(-2)  # noqa: N806
+                              - torch.cholesky_inverse(L))
+        return -g[..., None] * alpha, grad_K
+
+
+class CholeskyMarginalLogLikelihood(ExactMarginalLogLikelihood):
+    """GPyTorch's exact marginal likelihood, its Gaussian term by :class:`_GaussianLogDensity`.
+
+    Same value, same priors and added terms; only the gradient's linear algebra differs.
+    Multi-task outputs and NaN masking keep GPyTorch's own path.
+    """
+
+    def forward(self, function_dist: Any, target: torch.Tensor, *params: Any,
+                **kwargs: Any) -> torch.Tensor:
+        if (not isinstance(function_dist, MultivariateNormal)
+                or isinstance(function_dist, MultitaskMultivariateNormal)
+                or gpytorch.settings.observation_nan_policy.value() != "ignore"):
+            return super().forward(function_dist, target, *params, **kwargs)
+        output = self.likelihood(function_dist, *params, **kwargs)
+        res = _GaussianLogDensity.apply(target - output.mean, output.covariance_matrix)
+        res = self._add_other_terms(res, params)
+        return res.div_(function_dist.event_shape.numel())
+
+
 def fit_exact(model: torch.nn.Module, seed: int, maxiter: int = 200) -> None:
     """Fit hyperparameters by maximizing the exact marginal likelihood with L-BFGS-B.
 
     ``fit_gpytorch_mll`` starts from the model's current parameters (the warm start) and, when a
     fit fails, retries from prior samples drawn from torch's generator, which is seeded here.
     """
-    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    mll = CholeskyMarginalLogLikelihood(model.likelihood, model)
     with torch_seed(seed), exact(), warnings.catch_warnings():
         warnings.simplefilter("ignore", OptimizationWarning)
         warnings.simplefilter("ignore", NumericalWarning)
@@ -111,7 +162,7 @@ def fit_adam(model: torch.nn.Module, seed: int, steps: int, lr: float) -> None:
     clamps each constrained parameter into its bounds after every step, so a noise whose
     constraint has no transform cannot step below its floor.
     """
-    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    mll = CholeskyMarginalLogLikelihood(model.likelihood, model)
     mll.train()
     with torch_seed(seed), exact():
         fit_gpytorch_mll_torch(mll, step_limit=steps, stopping_criterion=None,
