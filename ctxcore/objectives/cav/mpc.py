@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -183,6 +183,7 @@ class CavMPC:
     v_ref: float = 0.5
     w12: float = 1.0
     fast: bool | None = None  # SQP warm steps (``fast.py``); None: on unless CTX_CAV_FAST=0
+    reuse_cold: bool = True  # a cold step with the last cold step's inputs: its result again
     fast_steps: int = field(default=0, repr=False)  # steps solved by the SQP path
     nonconvex_steps: int = field(default=0, repr=False)  # of which by the ipqp SQP
     cold_fast_steps: int = field(default=0, repr=False)  # of which cold steps (_cold_starts)
@@ -191,6 +192,7 @@ class CavMPC:
     _lam_x: np.ndarray | None = field(default=None, repr=False)
     _lam_g: np.ndarray | None = field(default=None, repr=False)
     _prev: np.ndarray | None = field(default=None, repr=False)  # the last fast step's output
+    _last_cold: tuple[Any, ...] | None = field(default=None, repr=False)  # see solve()
 
     def __post_init__(self) -> None:
         if self.fast is None:
@@ -252,6 +254,26 @@ class CavMPC:
         v2[1:] = state[3] + self._cv @ a2
         return p1, v1, p2, v2
 
+    def first_step_unsafe(self, state: np.ndarray) -> bool:
+        """Whether no inputs within their bounds (widened by ``FEAS_TOL``) keep the first
+        predicted step within ``FEAS_TOL`` of the safety constraint eq. (8): then every try of
+        the hard problem would be rejected (the fast ones and IPOPT's alike accept a solution
+        only within ``FEAS_TOL``), so :meth:`solve` goes straight to the slack problem — the
+        same solution, without the ~50 IPOPT iterations that prove the problem infeasible.
+
+        ``d² = p1'² + p2'²`` with ``p' = p + dt v + ½ dt² a`` is separable and convex in each
+        input, so its maximum over the input box is at the box's ends, car by car. This is
+        when both cars stand inside ``r`` of each other (a deadlock before the conflict
+        point): measured, such a step 140 ms before, the slack solve's ~20 ms after.
+        """
+        half = 0.5 * self.dt * self.dt
+        lo, hi = self.u_min - FEAS_TOL, self.u_max + FEAS_TOL
+        d2 = 0.0
+        for p, v in ((state[0], state[1]), (state[2], state[3])):
+            base = p + self.dt * v
+            d2 += max((base + half * lo) ** 2, (base + half * hi) ** 2)
+        return bool(self.r ** 2 - d2 > 2 * FEAS_TOL)  # 2×: the solver's rounding is far below
+
     def violation(self, x: np.ndarray, state: np.ndarray) -> float:
         """Largest violation of the bounds eq. (7) and the safety constraint eq. (8)."""
         h = self.horizon
@@ -268,7 +290,43 @@ class CavMPC:
         """Solve eq. (14) from ``state = [p1, v1, p2, v2]`` with ``ω1``, ``ω2`` (linear weights).
 
         Never raises: see the module docstring for the slack and default fallbacks.
+
+        A cold step (no warm start: the first of a run, or after a fallback's reset) is a
+        function of its inputs alone, so one whose state and weights equal the last cold step's
+        bit for bit gets that step's result again (``reuse_cold``), the counters and the warm
+        start it left included: the same solution, status, mode and iterations, only
+        ``solve_ms`` is this call's own. That is the deadlock in which both cars stand still
+        before the conflict point: every step is then the same infeasible hard problem, its
+        fast tries, IPOPT's infeasibility verdict and the slack solve, ~100 ms a step for up to
+        ``max_steps`` steps (measured: one such run of the paper study 20.3 s).
         """
+        t0 = time.perf_counter()
+        if self._x is not None or not self.reuse_cold:
+            return self._solve(state, w1, w2)
+        key = np.concatenate([np.asarray(state, float).ravel(), np.asarray(w1, float).ravel(),
+                              np.asarray(w2, float).ravel(), [self.w12]]).tobytes()
+        last = self._last_cold
+        if last is not None and last[0] == key:
+            _, sol, warm, counts = last
+            self._x, self._lam_x, self._lam_g, self._prev = warm
+            self.fast_steps += counts[0]
+            self.nonconvex_steps += counts[1]
+            self.cold_fast_steps += counts[2]
+            self.restart_steps += counts[3]
+            return replace(sol, solve_ms=(time.perf_counter() - t0) * 1e3)
+        before = self._counts()
+        sol = self._solve(state, w1, w2)
+        counts = tuple(a - b for a, b in zip(self._counts(), before, strict=True))
+        warm = tuple(None if a is None else a.copy()
+                     for a in (self._x, self._lam_x, self._lam_g, self._prev))
+        self._last_cold = (key, sol, warm, counts)
+        return sol
+
+    def _counts(self) -> tuple[int, int, int, int]:
+        return self.fast_steps, self.nonconvex_steps, self.cold_fast_steps, self.restart_steps
+
+    def _solve(self, state: np.ndarray | list[float], w1: np.ndarray | list[float],
+               w2: np.ndarray | list[float]) -> MPCSolution:
         h = self.horizon
         state = np.asarray(state, float)
         t0 = time.perf_counter()
@@ -278,7 +336,8 @@ class CavMPC:
         par[6:8] = w2
         par[8] = self.w12
         warm = self._x is not None
-        if self._buffers:
+        unsafe = self.first_step_unsafe(state)
+        if self._buffers and not unsafe:
             for key, prev, status in self._fast_tries(state, warm):
                 out = self._try_fast(key, prev)
                 if out is not None:
@@ -305,9 +364,12 @@ class CavMPC:
                     "lbg": self._lbg, "ubg": self._ubg}
             solver = self._solvers["cold"]
         mode = "hard"
-        status, x, lam_x, lam_g, iters = self._call(solver, args)
-        ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
-        if not ok and warm:  # a poor warm start: retry cold before softening the problem
+        if unsafe:  # no acceptable hard solution exists: the slack problem's turn
+            ok, x, lam_x, lam_g, iters = False, None, None, None, 0
+        else:
+            status, x, lam_x, lam_g, iters = self._call(solver, args)
+            ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
+        if not ok and warm and not unsafe:  # a poor warm start: retry cold before softening
             args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
                     "lbg": self._lbg, "ubg": self._ubg}
             status, x, lam_x, lam_g, iters2 = self._call(self._solvers["cold"], args)
