@@ -1,13 +1,16 @@
 """Benchmark of the CAV–HDV intersection objective (paper §IV): this tree against a baseline.
 
-``python -m bench.bench_cav [--baseline REV] [--runs N]``: the baseline revision's ``ctxcore``
-(default ``0f4ef13``, the code before issue #12) is extracted with ``git archive`` into a
-temporary directory and driven by ``bench/cav_worker.py`` in one process, this tree's by the
-same worker in another; both get the same seeded cases (z and θ uniform in [-2, 2]² as a study
-would ask them, seeds 0..N-1) one at a time, alternating which goes first, so machine load hits
-both alike. Figures per side: one run (median, p90 s), runs per second on one core, MPC solve
-per step (median, p99 ms), warm steps that went to IPOPT, slack fallbacks, the HDV action and
-the IRL estimate per step (the estimator replayed on the first 20 runs' HDV trajectories).
+``python -m bench.bench_cav [--baseline REV] [--runs N | --cases FILE] [--name NAME]``: the
+baseline revision's ``ctxcore`` (default ``0f4ef13``, the code before issue #12) is extracted
+with ``git archive`` into a temporary directory and driven by ``bench/cav_worker.py`` in one
+process, this tree's by the same worker in another; both get the same seeded cases (z and θ
+uniform in [-2, 2]² as a study would ask them, seeds 0..N-1; or ``--cases``, a JSON list of
+``{z, theta, seed}`` such as a study's slowest batches,
+``docs/results/deadlock/slow_batches.json``) one at a time, alternating which goes first, so
+machine load hits both alike. Figures per side: one run (median, p90 s), runs per second on
+one core, MPC solve per step (median, p99 ms), warm steps that went to IPOPT, slack
+fallbacks, the HDV action and the IRL estimate per step (the estimator replayed on the first
+20 runs' HDV trajectories).
 
 Equivalence, on all N runs: how many runs give every metric within 1e-6 relative of the
 baseline, and — where a different local optimum of the MPC was taken — whether the safety and
@@ -163,10 +166,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", default=BASELINE, help="git revision to compare against")
     ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--name", default="cav", help="bench/results/NAME.json")
+    ap.add_argument("--cases", default=None,
+                    help="a JSON list of {z, theta, seed} to run instead of --runs random ones")
     args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    cases = [{"z": rng.uniform(-2, 2, 2).tolist(), "theta": rng.uniform(-2, 2, 2).tolist(),
-              "seed": s} for s in range(args.runs)]
+    if args.cases:
+        cases = [{k: c[k] for k in ("z", "theta", "seed")}
+                 for c in json.loads(Path(args.cases).read_text())]
+    else:
+        rng = np.random.default_rng(0)
+        cases = [{"z": rng.uniform(-2, 2, 2).tolist(), "theta": rng.uniform(-2, 2, 2).tolist(),
+                  "seed": s} for s in range(args.runs)]
     with tempfile.TemporaryDirectory(prefix="ctx-bench-cav-") as tmp:
         extract(args.baseline, Path(tmp))
         sides = {"baseline": Worker(Path(tmp)), "new": Worker(ROOT)}
@@ -198,8 +208,10 @@ def main() -> None:
     figures["baseline_revision"] = args.baseline
     figures["load_average_1min_during"] = loads
     figures["load_average_1min"] = os.getloadavg()[0]
-    write_result("cav", figures, f"python -m bench.bench_cav --baseline {args.baseline} "
-                 f"--runs {args.runs}")
+    what = f"--cases {args.cases}" if args.cases else f"--runs {args.runs}"
+    name = "" if args.name == "cav" else f" --name {args.name}"
+    write_result(args.name, figures,
+                 f"python -m bench.bench_cav --baseline {args.baseline} {what}{name}")
 
 
 if __name__ == "__main__":
