@@ -264,7 +264,8 @@ class CavMPC:
         ``d² = p1'² + p2'²`` with ``p' = p + dt v + ½ dt² a`` is separable and convex in each
         input, so its maximum over the input box is at the box's ends, car by car. This is
         when both cars stand inside ``r`` of each other (a deadlock before the conflict
-        point): measured, such a step 140 ms before, the slack solve's ~20 ms after.
+        point): measured, such a step 140 ms before, the slack solve's ~20–40 ms after. The
+        step's ``iterations`` are then the slack solve's alone.
         """
         half = 0.5 * self.dt * self.dt
         lo, hi = self.u_min - FEAS_TOL, self.u_max + FEAS_TOL
@@ -296,9 +297,10 @@ class CavMPC:
         bit for bit gets that step's result again (``reuse_cold``), the counters and the warm
         start it left included: the same solution, status, mode and iterations, only
         ``solve_ms`` is this call's own. That is the deadlock in which both cars stand still
-        before the conflict point: every step is then the same infeasible hard problem, its
-        fast tries, IPOPT's infeasibility verdict and the slack solve, ~100 ms a step for up to
-        ``max_steps`` steps (measured: one such run of the paper study 20.3 s).
+        before the conflict point: every step is then the same slack solve (after
+        :meth:`first_step_unsafe`; before it, also the fast tries and IPOPT's infeasibility
+        verdict, ~100 ms a step) for up to ``max_steps`` steps (measured: one such run of the
+        paper study 20.3 s before both, 0.23 s after).
         """
         t0 = time.perf_counter()
         if self._x is not None or not self.reuse_cold:
