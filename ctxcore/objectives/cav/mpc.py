@@ -306,7 +306,7 @@ class CavMPC:
         if self._x is not None or not self.reuse_cold:
             return self._solve(state, w1, w2)
         key = np.concatenate([np.asarray(state, float).ravel(), np.asarray(w1, float).ravel(),
-                              np.asarray(w2, float).ravel(), [self.w12]]).tobytes()
+                              np.asarray(w2, float).ravel()]).tobytes()  # w12: fixed per MPC
         last = self._last_cold
         if last is not None and last[0] == key:
             _, sol, warm, counts = last
@@ -355,29 +355,11 @@ class CavMPC:
                     return MPCSolution(out[:h].copy(), out[h:n].copy(), p1, v1, p2, v2, key,
                                        "hard", (time.perf_counter() - t0) * 1e3, 0)
         par = par.copy()  # IPOPT's argument: not the buffer the next step overwrites
-        if warm:
-            args = {"x0": self._shift(self._x, 2, h), "p": par, "lbx": self._lbx,
-                    "ubx": self._ubx, "lbg": self._lbg, "ubg": self._ubg,
-                    "lam_x0": self._shift(self._lam_x, 2, h),
-                    "lam_g0": self._shift(self._lam_g, 2, h)}
-            solver = self._solvers["warm"]
-        else:
-            args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
-                    "lbg": self._lbg, "ubg": self._ubg}
-            solver = self._solvers["cold"]
         mode = "hard"
         if unsafe:  # no acceptable hard solution exists: the slack problem's turn
             ok, x, lam_x, lam_g, iters = False, None, None, None, 0
         else:
-            status, x, lam_x, lam_g, iters = self._call(solver, args)
-            ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
-        if not ok and warm and not unsafe:  # a poor warm start: retry cold before softening
-            args = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
-                    "lbg": self._lbg, "ubg": self._ubg}
-            status, x, lam_x, lam_g, iters2 = self._call(self._solvers["cold"], args)
-            iters += iters2
-            ok = x is not None and status in _OK \
-                and self.violation(x, state) <= FEAS_TOL
+            ok, status, x, lam_x, lam_g, iters = self._hard_ipopt(state, par, warm)
         if ok:
             self._x, self._lam_x, self._lam_g, self._prev = x, lam_x, lam_g, None
         else:
@@ -399,6 +381,27 @@ class CavMPC:
         p1, v1, p2, v2 = self._predict(x, state)
         return MPCSolution(x[:h].copy(), x[h:2 * h].copy(), p1, v1, p2, v2, status, mode, ms,
                            iters)
+
+    def _hard_ipopt(self, state: np.ndarray, par: np.ndarray,
+                    warm: bool) -> tuple[bool, str, Any, Any, Any, int]:
+        """IPOPT on the hard problem, warm-started when ``warm``, retried cold if that fails:
+        ``(ok, status, x, lam_x, lam_g, iterations)``, ``ok`` when the solution is accepted."""
+        h = self.horizon
+        cold = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
+                "lbg": self._lbg, "ubg": self._ubg}
+        if warm:
+            args = {**cold, "x0": self._shift(self._x, 2, h),
+                    "lam_x0": self._shift(self._lam_x, 2, h),
+                    "lam_g0": self._shift(self._lam_g, 2, h)}
+            status, x, lam_x, lam_g, iters = self._call(self._solvers["warm"], args)
+        else:
+            status, x, lam_x, lam_g, iters = self._call(self._solvers["cold"], cold)
+        ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
+        if not ok and warm:  # a poor warm start: retry cold before softening the problem
+            status, x, lam_x, lam_g, iters2 = self._call(self._solvers["cold"], cold)
+            iters += iters2
+            ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
+        return ok, status, x, lam_x, lam_g, iters
 
     def _fast_tries(self, state: np.ndarray,
                     warm: bool) -> Iterator[tuple[str, np.ndarray | None, str]]:
