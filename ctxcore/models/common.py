@@ -17,10 +17,12 @@ from botorch.fit import fit_gpytorch_mll
 from botorch.optim.fit import fit_gpytorch_mll_torch
 from gpytorch.distributions import MultitaskMultivariateNormal, MultivariateNormal
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from linear_operator.operators import DenseLinearOperator
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.warnings import NumericalWarning
 
 from ctxcore.config import settings
+from ctxcore.models.kernels import TrainCovariance
 from ctxcore.seeding import TORCH_STATE_LOCK, torch_seed
 
 DTYPE = torch.float64
@@ -124,9 +126,16 @@ class _GaussianLogDensity(torch.autograd.Function):
 class CholeskyMarginalLogLikelihood(ExactMarginalLogLikelihood):
     """GPyTorch's exact marginal likelihood, its Gaussian term by :class:`_GaussianLogDensity`.
 
-    Same value, same priors and added terms; only the gradient's linear algebra differs.
+    Same value, same priors and added terms; only the gradient's linear algebra differs. The
+    kernel matrix of a supported kernel (:class:`~ctxcore.models.kernels.TrainCovariance`: the
+    surrogate's product kernel, the solution model's scaled kernel) is computed with closed-form
+    lengthscale gradients from squared differences kept for the whole fit.
     Multi-task outputs and NaN masking keep GPyTorch's own path.
     """
+
+    def __init__(self, likelihood: Any, model: Any) -> None:
+        super().__init__(likelihood, model)
+        self._train_covariance = TrainCovariance()
 
     def forward(self, function_dist: Any, target: torch.Tensor, *params: Any,
                 **kwargs: Any) -> torch.Tensor:
@@ -134,6 +143,9 @@ class CholeskyMarginalLogLikelihood(ExactMarginalLogLikelihood):
                 or isinstance(function_dist, MultitaskMultivariateNormal)
                 or gpytorch.settings.observation_nan_policy.value() != "ignore"):
             return super().forward(function_dist, target, *params, **kwargs)
+        K = self._train_covariance(function_dist.lazy_covariance_matrix)  # noqa: N806
+        if K is not None:  # as an operator: a plain tensor would be factorized on the spot
+            function_dist = MultivariateNormal(function_dist.mean, DenseLinearOperator(K))
         output = self.likelihood(function_dist, *params, **kwargs)
         res = _GaussianLogDensity.apply(target - output.mean, output.covariance_matrix)
         res = self._add_other_terms(res, params)
