@@ -276,6 +276,7 @@ class ProcessPoolExecutor(Executor):
         self._tokens = itertools.count(1)
         self._flight: dict[int, _PoolBatch] = {}
         self._killed_pools: set[int] = set()
+        self._retired: list[threading.Thread | None] = []  # replaced pools' manager threads
         self._pool = self._new_pool()
         self._listener = threading.Thread(target=self._listen, name="ctx-pool-starts",
                                           daemon=True)
@@ -303,6 +304,7 @@ class ProcessPoolExecutor(Executor):
     def _replace_pool(self, broken: futures.ProcessPoolExecutor) -> None:
         with self._lock:
             if self._pool is broken and not self._closed:
+                self._retired.append(_manager_thread(broken))
                 broken.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()
 
@@ -396,11 +398,18 @@ class ProcessPoolExecutor(Executor):
             pool = self._pool
         # the pool's own shutdown would wait for a hung run forever: stop its processes
         processes = list(getattr(pool, "_processes", {}).values())
+        manager = _manager_thread(pool)
         pool.shutdown(wait=False, cancel_futures=True)
         for p in processes:
             p.terminate()
         for p in processes:
             p.join(5)
+        # CPython 3.11's exit hook wakes each pool's manager thread through a pipe that the
+        # thread closes as it ends, without a lock: an exit (a Ctrl-C) while one was ending
+        # printed "OSError: [Errno 9] Bad file descriptor" with a traceback. Let them end first.
+        for thread in [*self._retired, manager]:
+            if thread is not None:
+                thread.join(5)
         # a process terminated while reporting its start leaves the queue's write lock held:
         # a plain put would then block this close forever (seen when shutting down while
         # batches run); put from a daemon thread and give up on it after 5 s
@@ -409,6 +418,11 @@ class ProcessPoolExecutor(Executor):
         stopper.join(5)
         self._listener.join(5)
         self._shared_dir.cleanup()
+
+
+def _manager_thread(pool: futures.ProcessPoolExecutor) -> threading.Thread | None:
+    """The pool's manager thread (``shutdown`` forgets it), ``None`` before its first submit."""
+    return getattr(pool, "_executor_manager_thread", None)
 
 
 @dataclass

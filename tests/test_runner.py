@@ -19,6 +19,7 @@ from ctxcore.executors import (
     InProcessExecutor,
     ProcessPoolExecutor,
     Run,
+    _manager_thread,
     results_of,
     run_batch,
 )
@@ -219,6 +220,25 @@ def test_close_does_not_wait_for_a_hung_batch():
     t0 = time.monotonic()
     pool.close()
     assert time.monotonic() - t0 < 10
+
+
+def test_close_lets_each_pools_manager_thread_end_first():
+    """``close`` joins the manager threads of the live pool and of a replaced one. CPython
+    3.11's exit hook wakes them through a pipe that each closes as it ends, without a lock, so
+    an exit right after ``close`` (a Ctrl-C on ``ctx evaluate``) printed "OSError: [Errno 9]
+    Bad file descriptor" with a traceback. Each thread is made to take 1 s to end."""
+    pool = ProcessPoolExecutor(1)
+    pool._replace_pool(pool._pool)  # as after a killed batch
+    pool.submit(Batch(_pid_after, (Run((0.0,), (0.0,), 1),))).result(60)
+    managers = [*pool._retired, _manager_thread(pool._pool)]
+    assert len(managers) == 2 and all(m is not None for m in managers)
+    for m in managers:
+        def slow_end(end=m.join_executor_internals) -> None:
+            time.sleep(1.0)
+            end()
+        m.join_executor_internals = slow_end
+    pool.close()
+    assert not [m for m in managers if m.is_alive()]
 
 
 def test_an_objective_error_from_a_process_pool_names_the_seed():
