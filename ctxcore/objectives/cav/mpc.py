@@ -389,18 +389,18 @@ class CavMPC:
         h = self.horizon
         cold = {"x0": np.zeros(2 * h), "p": par, "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": self._lbg, "ubg": self._ubg}
-        if warm:
-            args = {**cold, "x0": self._shift(self._x, 2, h),
-                    "lam_x0": self._shift(self._lam_x, 2, h),
-                    "lam_g0": self._shift(self._lam_g, 2, h)}
-            status, x, lam_x, lam_g, iters = self._call(self._solvers["warm"], args)
-        else:
-            status, x, lam_x, lam_g, iters = self._call(self._solvers["cold"], cold)
-        ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
-        if not ok and warm:  # a poor warm start: retry cold before softening the problem
-            status, x, lam_x, lam_g, iters2 = self._call(self._solvers["cold"], cold)
-            iters += iters2
+        tries = [("cold", cold)]
+        if warm:  # a poor warm start: retry cold before softening the problem
+            tries.insert(0, ("warm", {**cold, "x0": self._shift(self._x, 2, h),
+                                      "lam_x0": self._shift(self._lam_x, 2, h),
+                                      "lam_g0": self._shift(self._lam_g, 2, h)}))
+        iters = 0
+        for key, args in tries:
+            status, x, lam_x, lam_g, n = self._call(self._solvers[key], args)
+            iters += n
             ok = x is not None and status in _OK and self.violation(x, state) <= FEAS_TOL
+            if ok:
+                break
         return ok, status, x, lam_x, lam_g, iters
 
     def _fast_tries(self, state: np.ndarray,
