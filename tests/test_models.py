@@ -363,8 +363,9 @@ def test_train_covariance_leaves_other_kernels_to_gpytorch_and_follows_new_input
     X = torch.tensor(np.random.default_rng(0).random((12, 3)), dtype=DTYPE)
     tc = TrainCovariance()
     with exact(), gpytorch.settings.debug(False):
-        assert tc(scaled(base_kernel("matern32", None, 3, batch_shape=torch.Size([2]))
-                         , batch_shape=torch.Size([2]))(X)) is None  # one GP per output
+        per_output = torch.Size([2])  # one GP per output
+        assert tc(scaled(base_kernel("matern32", None, 3, batch_shape=per_output),
+                         batch_shape=per_output)(X)) is None
         assert tc(DeepKernel(3)(X)) is None
         assert tc(gpytorch.kernels.PeriodicKernel()(X)) is None
         assert tc(gpytorch.kernels.MaternKernel(nu=0.5, ard_num_dims=3)(X)) is None

@@ -145,8 +145,8 @@ class _ProductCovariance(torch.autograd.Function):
             factors.append(k)
             slopes.append(h)
             scales.append(c)
-        prod = factors[0] if len(factors) == 1 else torch.mul(factors[0], factors[1])
-        for k in factors[2:]:
+        prod = factors[0]
+        for k in factors[1:]:
             prod = prod * k
         ctx.sq_diffs, ctx.scales = sq_diffs, scales
         ctx.save_for_backward(s, prod, *factors, *slopes, *lengthscales)
@@ -192,9 +192,13 @@ class TrainCovariance:
         self._x: torch.Tensor | None = None
         self._sq: dict[tuple[int, ...], torch.Tensor] = {}
 
-    def _sq_diffs(self, x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    def _follow(self, x: torch.Tensor) -> None:
+        """Drop the kept differences when the inputs are not those they were computed from."""
         if self._x is None or self._x.shape != x.shape or not torch.equal(self._x, x):
             self._x, self._sq = x.detach().clone(), {}
+
+    def _sq_diffs(self, dims: tuple[int, ...]) -> torch.Tensor:
+        assert self._x is not None
         if dims not in self._sq:
             xd = self._x[:, list(dims)]
             self._sq[dims] = (xd.T.unsqueeze(-1) - xd.T.unsqueeze(-2)).pow(2)  # d × n × n
@@ -231,5 +235,6 @@ class TrainCovariance:
             lengthscales.append(part.lengthscale.reshape(-1))
         if sum(len(d) for d in dims_of) * x.shape[0] ** 2 > MAX_SQ_DIFF_ELEMENTS:
             return None
-        sq = tuple(self._sq_diffs(x, d) for d in dims_of)
+        self._follow(x)
+        sq = tuple(self._sq_diffs(d) for d in dims_of)
         return _ProductCovariance.apply(s, sq, tuple(kinds), *lengthscales)
