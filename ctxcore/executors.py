@@ -276,7 +276,7 @@ class ProcessPoolExecutor(Executor):
         self._tokens = itertools.count(1)
         self._flight: dict[int, _PoolBatch] = {}
         self._killed_pools: set[int] = set()
-        self._retired: list[threading.Thread | None] = []  # replaced pools' manager threads
+        self._retired: list[threading.Thread] = []  # replaced pools' manager threads
         self._pool = self._new_pool()
         self._listener = threading.Thread(target=self._listen, name="ctx-pool-starts",
                                           daemon=True)
@@ -304,7 +304,11 @@ class ProcessPoolExecutor(Executor):
     def _replace_pool(self, broken: futures.ProcessPoolExecutor) -> None:
         with self._lock:
             if self._pool is broken and not self._closed:
-                self._retired.append(_manager_thread(broken))
+                # keep only threads still ending: a long-lived executor replaces its pool at
+                # every timed-out batch, and ended threads need no join
+                manager = _manager_thread(broken)
+                self._retired = [t for t in [*self._retired, manager]
+                                 if t is not None and t.is_alive()]
                 broken.shutdown(wait=False, cancel_futures=True)
                 self._pool = self._new_pool()
 
