@@ -2,6 +2,7 @@
 
     python bench/bench_scaling.py run [--workers 1 2 4 8 16] [--latency 0.3] [--setting seq ...]
     python bench/bench_scaling.py report      # bench/results/scaling.json from the runs so far
+    python bench/bench_scaling.py run --runs bench/results/other.jsonl ...   # another record
 
 One study on ``synthetic.latency`` (every run waits ``--latency`` seconds: latency-bound, so
 16 workers fit on a 2-core machine) is submitted to an in-process service runtime (the
@@ -51,10 +52,10 @@ def spec(setting: str, latency: float, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def done_runs() -> list[dict[str, Any]]:
-    if not RUNS.exists():
+def done_runs(path: Path = RUNS) -> list[dict[str, Any]]:
+    if not path.exists():
         return []
-    return [json.loads(line) for line in RUNS.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
@@ -105,8 +106,8 @@ def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
             "worker_hosts": len(workers_seen), "values": [e.value for e in evs]}
 
 
-def report() -> dict[str, Any]:
-    rows = done_runs()
+def report(path: Path = RUNS) -> dict[str, Any]:
+    rows = done_runs(path)
     table: dict[str, Any] = {}
     for r in rows:
         key = f"{r['setting']}@{r['latency']:g}s"
@@ -136,24 +137,29 @@ def main() -> None:
     run.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     run.add_argument("--setting", nargs="+", default=["seq", "p4q2"], choices=list(SETTINGS))
     run.add_argument("--latency", type=float, default=0.3)
-    sub.add_parser("report")
+    rep = sub.add_parser("report")
+    for p in (run, rep):
+        p.add_argument("--runs", type=Path, default=RUNS,
+                       help="the record of runs (JSON lines; runs in it are skipped)")
     args = ap.parse_args()
+    path = args.runs
     if args.cmd == "run":
         os.environ.setdefault("CTX_LOG_LEVEL", "warning")
         for setting in args.setting:
             for n in args.workers:
                 if any(r["setting"] == setting and r["workers"] == n and
-                       r["latency"] == args.latency for r in done_runs()):
+                       r["latency"] == args.latency for r in done_runs(path)):
                     print(f"{setting} N={n} latency {args.latency:g}: done already, skipped")
                     continue
                 print(f"{setting} N={n} latency {args.latency:g} s: starting", flush=True)
                 res = run_one(setting, n, args.latency)
-                RUNS.parent.mkdir(parents=True, exist_ok=True)
-                with RUNS.open("a") as fh:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                with path.open("a") as fh:
                     fh.write(json.dumps(res) + "\n")
                 print(f"{setting} N={n}: {res['wall_s']} s, {res['evaluations_per_min']} "
                       f"evaluations/min", flush=True)
-    write_result("scaling", report(), command="python bench/bench_scaling.py " +
+    name = "scaling" if path == RUNS else path.stem
+    write_result(name, report(path), command="python bench/bench_scaling.py " +
                  " ".join(sys.argv[1:]))
 
 

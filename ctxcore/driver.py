@@ -23,17 +23,19 @@ loops run at once (a finished one frees its slot for the next context); each con
 q consecutive steps to a batch. A new context is chosen with the running ones' solutions
 believed at GP_s's mean (kriging believer, so log-det/trace/ipv see them); within a batch each
 acquisition sees every point chosen before it (UCB on GP_o conditioned on them at its mean,
-GP-BUCB; qLogNEI with ``X_pending``). ``ask_batch()`` returns the batch; its requests are told
-in any order, the data applied in the batch's order and every GP refitted once, after the
-last. The points asked do not depend on the workers or their timing; restore works with a
-partly told batch. With P = q = 1 none of this runs: the driver is the sequential one.
+GP-BUCB; qLogNEI with ``X_pending``). ``ask_batch()`` returns the batch; ``stream()`` yields
+it one request at a time, each chosen when drawn, so that a caller runs the first requests
+while the driver chooses the next. Its requests are told in any order, the data applied in the
+batch's order and every GP refitted once, after the last. The points asked do not depend on the
+workers or their timing; restore works with a partly told batch. With P = q = 1 none of this
+runs: the driver is the sequential one.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from functools import wraps
 from typing import Any, TypeVar
@@ -211,7 +213,8 @@ class StudyDriver:
                                     derive(seed, "sobol-context"))
             self._schedule = batch_schedule(spec)
             self._batch_index = 0
-            self._batch: list[Request] | None = None
+            self._batch: list[Request] | None = None  # the current batch's chosen requests
+            self._chooser: Iterator[Request] | None = None  # chooses the rest of them
             self._told: dict[tuple[int, int], tuple[Any, ...]] = {}
             self._thetas: dict[int, np.ndarray] = {}  # running inner loops' contexts
             self._counts: dict[int, int] = {}  # told values applied per running inner loop
@@ -260,7 +263,6 @@ class StudyDriver:
             self._pending = self._make_request()
         return self._pending
 
-    @_holding_torch_state
     def ask_batch(self) -> list[Request]:
         """Every request of the current batch (told ones included), ``[]`` when the study is
         complete. Idempotent until the whole batch is told, in any order; nothing is refitted
@@ -270,9 +272,51 @@ class StudyDriver:
             return [] if req is None else [req]
         if self.done:
             return []
+        while self._choose_next() is not None:
+            pass
+        return list(self._batch or [])
+
+    def stream(self) -> Iterator[Request]:
+        """The untold requests of the current batch, each chosen when it is drawn: a caller
+        dispatches one while the driver chooses the next (with ``parallel`` settings each
+        draw runs that request's acquisition, under the torch lock, releasing it between
+        draws). It yields the requests :meth:`ask_batch` returns, in its order, skipping the
+        told ones; tells are allowed between draws. Sequential specs: the pending request.
+
+        The points do not depend on when the draws happen: each request is chosen from the
+        data before its batch and the points chosen before it, never from a value told in
+        the meantime (those are applied when the whole batch is told)."""
+        if not self.batched:
+            req = self.ask()
+            if req is not None:
+                yield req
+            return
+        index, seen = self._batch_index, 0
+        while not self.done and self._batch_index == index:
+            batch = self._batch or []
+            if seen < len(batch):
+                req, seen = batch[seen], seen + 1
+                if (req.outer, req.inner) not in self._told:
+                    yield req
+            elif self._choose_next() is None:
+                return
+
+    @_holding_torch_state
+    def _choose_next(self) -> Request | None:
+        """Choose the current batch's next request (``None`` once all are chosen)."""
+        if self.done:
+            return None
         if self._batch is None:
-            self._batch = self._make_batch(self._schedule[self._batch_index])
-        return list(self._batch)
+            self._batch = []
+            self._chooser = self._batch_requests(self._schedule[self._batch_index])
+        if self._chooser is None:
+            return None
+        req = next(self._chooser, None)
+        if req is None:
+            self._chooser = None
+            return None
+        self._batch.append(req)
+        return req
 
     @property
     def untold(self) -> list[Request]:
@@ -314,10 +358,11 @@ class StudyDriver:
         return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), self._seeds(j, k),
                        kind)
 
-    def _make_batch(self, pairs: list[tuple[int, int]]) -> list[Request]:
+    def _batch_requests(self, pairs: list[tuple[int, int]]) -> Iterator[Request]:
         """The requests at ``pairs`` (one batch of :func:`batch_schedule`), chosen greedily in
-        order: each new context with the running ones pending, each acquisition with every
-        point chosen before it in the batch pending (all contexts share GP_o)."""
+        order, one per ``next()``: the new contexts first, each with the running ones
+        pending, then each acquisition with every point chosen before it in the batch pending
+        (all contexts share GP_o)."""
         for j in sorted({j for j, k in pairs if k == 0}):
             running = [self._thetas[i] for i in sorted(self._thetas)]
             self._thetas[j] = self._batch_context(j, running)
@@ -327,7 +372,6 @@ class StudyDriver:
         pending: list[tuple[np.ndarray, np.ndarray]] = []
         chosen_confirms: dict[int, list[np.ndarray]] = {}
         sobol_i = self._sobol_used
-        out = []
         for j, k in pairs:
             theta = self._thetas[j]
             n0 = inner.initial if j == 0 else 0
@@ -352,9 +396,7 @@ class StudyDriver:
                     z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
                 kind = inner.acquisition
             pending.append((np.asarray(z, float), theta))
-            out.append(Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds,
-                               kind))
-        return out
+            yield Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds, kind)
 
     def _batch_context(self, j: int, running: list[np.ndarray]) -> np.ndarray:
         """Context ``j`` chosen with the ``running`` contexts' solutions pending (kriging
@@ -531,7 +573,7 @@ class StudyDriver:
         self.history.append(Observation(request, value, variance,
                                         metrics if self.constraints or
                                         self.spec.objective.target != "value" else None))
-        if len(self._told) < len(asked):
+        if len(self._told) < len(self._schedule[self._batch_index]):  # some not even chosen
             return TellResult(checkpoint=self.checkpoint(), batch_complete=False)
         return self._complete_batch()
 
@@ -577,6 +619,7 @@ class StudyDriver:
             self._publish()
         self._batch_index += 1
         self._batch = None
+        self._chooser = None
         self._told = {}
         return TellResult(policy_version=self.policy_version if new else None,
                           checkpoint=self.checkpoint(), solutions=tuple(new))

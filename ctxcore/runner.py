@@ -2,9 +2,10 @@
 
 Every caller goes through :class:`BatchRunner`: :func:`ctxcore.run_study` (an in-memory sink),
 the service's orchestrator (the SQL store) and ``ctx evaluate`` (its ``runs.jsonl``). A caller
-gives a list of :class:`Job` (a key of its own and a :class:`~ctxcore.executors.Batch`) and a
-:class:`ResultSink`; the runner submits them to an :class:`~ctxcore.executors.Executor`, at most
-``window`` at a time, and gives each outcome to the sink the moment it arrives.
+gives a list (or a lazy iterable: a driver choosing requests as they are drawn) of :class:`Job`
+(a key of its own and a :class:`~ctxcore.executors.Batch`) and a :class:`ResultSink`; the runner
+submits them to an :class:`~ctxcore.executors.Executor`, at most ``window`` at a time, and gives
+each outcome to the sink the moment it arrives.
 
 **The failure rule** (the only one; docs/reliability.md). An *attempt* of a batch fails when
 
@@ -25,9 +26,10 @@ returns ``interrupted`` at once, leaving the batches in flight to the executor.
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections import deque
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterable
 from concurrent import futures
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
@@ -154,29 +156,48 @@ class BatchRunner:
     should_stop: Callable[[], bool] | None = None
     poll: float = 0.2
 
-    def run(self, jobs: Sequence[Job[K]], sink: ResultSink[K],
+    def run(self, jobs: Iterable[Job[K]], sink: ResultSink[K],
             on_failed: Callable[[K, RunFailed], None] | None = None,
             group: Callable[[K], Hashable] = lambda key: key) -> RunReport:
         """Run every job; returns when all are stored (or failed, with ``on_failed``) or the
         run was interrupted.
 
+        ``jobs`` may be lazy (a generator whose ``next()`` chooses the next request): it is
+        drawn one job per turn of the loop, between polls of the batches in flight, and
+        ahead of the window, so that the draws overlap the runs and every result is stored
+        as it arrives.
+
         Raises :class:`RunFailed` when a batch used up its attempts, unless ``on_failed`` is
         given: then ``on_failed(key, error)`` is called, the queued and in-flight jobs of the
-        same ``group(key)`` are dropped (in-flight ones cancelled, never counted as attempts)
-        and the run goes on with the other groups.
+        same ``group(key)`` are dropped (in-flight ones cancelled, never counted as attempts),
+        so are the later ones of that group drawn from ``jobs``, and the run goes on with the
+        other groups.
         """
         if self.attempts < 1:
             raise ValueError("attempts must be at least 1")
-        queue: deque[Job[K]] = deque(jobs)
+        source = iter(jobs)
+        drawing = True  # until ``jobs`` is exhausted
+        queue: deque[Job[K]] = deque()
         flight: dict[futures.Future[BatchOutcome], _InFlight[K]] = {}
         report = RunReport()
-        window = self.window or max(1, len(queue))
+        window = self.window or sys.maxsize
         dropped: set[Hashable] = set()  # groups failed by one of their batches (on_failed)
         try:
-            while queue or flight:
+            while queue or flight or drawing:
+                if drawing:
+                    job = next(source, None)
+                    if job is None:
+                        drawing = False
+                    elif group(job.key) not in dropped:
+                        queue.append(job)
                 while queue and len(flight) < window:
                     self._submit(queue.popleft(), sink, flight, counted=True)
-                done, _ = futures.wait(list(flight), timeout=self.poll,
+                if not flight:  # nothing to wait for: draw on (or end the loop)
+                    if drawing and self._stopping():
+                        report.interrupted = True
+                        return report
+                    continue
+                done, _ = futures.wait(list(flight), timeout=0 if drawing else self.poll,
                                        return_when=futures.FIRST_COMPLETED)
                 if self._stopping():
                     report.interrupted = True

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,10 +89,11 @@ class _RequestsSink(MemorySink[tuple[int, int]]):
     """Outcomes keyed ``(request index, batch index)``; calls ``complete(i)`` the moment the
     last batch of request ``i`` is stored."""
 
-    def __init__(self, sizes: list[int], complete: Callable[[int], None]) -> None:
+    def __init__(self, complete: Callable[[int], None]) -> None:
         super().__init__()
-        self.sizes, self.complete = sizes, complete
-        self.count = [0] * len(sizes)
+        self.complete = complete
+        self.sizes: list[int] = []  # batches of each request, appended as it is drawn
+        self.count: Counter[int] = Counter()
 
     def stored(self, key: tuple[int, int], outcome: Any) -> None:
         if key in self.outcomes:
@@ -104,15 +106,18 @@ class _RequestsSink(MemorySink[tuple[int, int]]):
 
 
 def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
-                      requests: list[Request], batch_size: int,
+                      requests: Iterable[Request], batch_size: int,
                       on_done: Callable[[Evaluation], None] | None = None) -> list[Evaluation]:
     """Run every seed of one or several requests at once, in batches of ``batch_size``: all
     their batches go to the runner together (its window), and ``on_done(evaluation)`` is
-    called as each request completes, in completion order. A batch that fails on every
-    attempt (:mod:`ctxcore.runner`) fails its own request only, with the reason; the other
-    requests' batches go on undisturbed. Returns the evaluations in request order."""
+    called as each request completes, in completion order. ``requests`` may be lazy
+    (:meth:`StudyDriver.stream`): each request's batches are dispatched as it is drawn, while
+    the next is chosen. A batch that fails on every attempt (:mod:`ctxcore.runner`) fails its
+    own request only, with the reason; the other requests' batches go on undisturbed. Returns
+    the evaluations in request order."""
     t0 = time.perf_counter()
-    splits = [split_batches(r.seeds, batch_size) for r in requests]
+    drawn: list[Request] = []
+    splits: list[list[list[int]]] = []
     done: dict[int, Evaluation] = {}
 
     def finish(ev: Evaluation, i: int) -> None:
@@ -122,18 +127,25 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
 
     def complete(i: int) -> None:
         runs = results_of({b: sink.outcomes[(i, b)] for b in range(len(splits[i]))})
-        finish(Evaluation(requests[i], aggregate(runs), runs, "done", None,
+        finish(Evaluation(drawn[i], aggregate(runs), runs, "done", None,
                           time.perf_counter() - t0), i)
 
     def failed(key: tuple[int, int], exc: RunFailed) -> None:
-        finish(Evaluation(requests[key[0]], None, [], "failed", request_failure(key, exc),
+        finish(Evaluation(drawn[key[0]], None, [], "failed", request_failure(key, exc),
                           time.perf_counter() - t0), key[0])
 
-    sink = _RequestsSink([len(b) for b in splits], complete)
-    jobs = [Job((i, b), Batch.repeat(objective, r.z, r.theta, seeds))
-            for i, r in enumerate(requests) for b, seeds in enumerate(splits[i])]
-    runner.run(jobs, sink, on_failed=failed, group=by_request)
-    return [done[i] for i in range(len(requests))]
+    sink = _RequestsSink(complete)
+
+    def jobs() -> Iterator[Job[tuple[int, int]]]:
+        for i, req in enumerate(requests):
+            drawn.append(req)
+            splits.append(split_batches(req.seeds, batch_size))
+            sink.sizes.append(len(splits[i]))
+            for b, seeds in enumerate(splits[i]):
+                yield Job((i, b), Batch.repeat(objective, req.z, req.theta, seeds))
+
+    runner.run(jobs(), sink, on_failed=failed, group=by_request)
+    return [done[i] for i in range(len(drawn))]
 
 
 def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
@@ -148,9 +160,10 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         executor: where runs happen; ``None`` runs them in this process.
         progress: called after every evaluation with the driver and the evaluation.
 
-    With ``parallel`` settings every request of a batch is dispatched at once (all their
-    simulation batches through one :class:`BatchRunner`), each told as it completes; the
-    driver refits when the last one is told.
+    With ``parallel`` settings every request of a batch is dispatched as the driver chooses
+    it (all their simulation batches through one :class:`BatchRunner`, the next request
+    chosen while the first ones run), each told as it completes; the driver refits when the
+    last one is told.
         attempts, batch_timeout: the batch runner's failure rule (:mod:`ctxcore.runner`), as in
             the service: a batch whose objective raises or returns NaN/inf, or runs longer than
             ``batch_timeout`` seconds, is run again, up to ``attempts`` times in all.
@@ -176,8 +189,8 @@ def run_study(spec: StudySpec, objective: ObjectiveLike | None = None,
         if progress is not None:
             progress(driver, ev)
 
-    while driver.ask_batch():  # sequential specs: a batch of one request
-        evaluate_requests(runner, fn, driver.untold, spec.objective.batch_size, on_done=tell)
+    while not driver.done:  # sequential specs: a batch of one request
+        evaluate_requests(runner, fn, driver.stream(), spec.objective.batch_size, on_done=tell)
     if driver.policy is None:
         raise StudyStateError("the study finished without a policy")
     return StudyResult(spec, driver.policy, evaluations, list(driver.solutions),

@@ -132,6 +132,39 @@ def test_a_batch_is_idempotent_and_refits_once():
         d.tell(d.ask(), float("inf"))
 
 
+def test_stream_chooses_one_request_per_draw_and_tells_between_draws_change_nothing():
+    sp = spec_2d()
+    a, b = StudyDriver(sp), StudyDriver(sp)
+    ta = drive(a)  # ask_batch, then the tells in the batch's order
+    stream = b.stream()
+    first = next(stream)
+    assert b.untold == [first]  # one request chosen: its batches can run while the rest is
+    r = b.tell(first, value_of(first))  # told before the rest of its batch is even chosen
+    assert not r.batch_complete and b.surrogate.n == 0 and b.untold == []
+    told = [Observation(first, value_of(first))]
+    while not b.done:
+        for req in (stream if len(told) == 1 else b.stream()):
+            assert b.untold[-1] == req  # the request drawn is the last chosen
+            value = value_of(req)
+            b.tell(req, value)
+            told.append(Observation(req, value))
+    assert [o.request for o in told] == [o.request for o in ta]
+    assert b.policy.to_json() == a.policy.to_json()
+
+
+def test_a_stream_left_mid_batch_resumes_and_ask_batch_completes_it():
+    sp = spec_2d()
+    ref = StudyDriver(sp).ask_batch()
+    d = StudyDriver(sp)
+    stream = d.stream()
+    r0, r1 = next(stream), next(stream)
+    d.tell(r1, value_of(r1))
+    assert [r0, r1] == ref[:2]
+    assert list(d.stream()) == [r0, ref[2], ref[3]]  # the told one skipped, the rest chosen
+    assert d.ask_batch() == ref and d.untold == [r0, ref[2], ref[3]]
+    assert list(stream) == ref[2:]  # the first stream goes on where it was, choosing nothing
+
+
 def test_q_points_of_one_context_differ_and_the_believer_shrinks_variance_only():
     sp = spec_2d(outer={"iterations": 2, "initial": 1}, parallel={"contexts": 1, "inner_batch": 3},
                  inner={"iterations": 6, "initial": 3})

@@ -315,3 +315,84 @@ def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_lazy_source_is_dispatched_as_it_is_drawn():
+    """A generator of jobs (a driver choosing requests one by one): each job is submitted
+    before the next is drawn, and a result already in is stored before the next draw, so
+    the draws overlap the runs; the results are those of the same jobs given as a list."""
+    ex = Scripted({})
+    sink: MemorySink[int] = MemorySink()
+    seen: list[tuple[list[int], list[int]]] = []  # at each draw: (submitted, stored) so far
+
+    def draw():
+        for job in _jobs(4):
+            seen.append((list(ex.submits), sorted(sink.outcomes)))
+            yield job
+
+    report = BatchRunner(ex, window=2).run(draw(), sink)
+    assert report.stored == 4 and not report.interrupted
+    assert seen == [([], []), ([0], [0]), ([0, 2], [0, 1]), ([0, 2, 4], [0, 1, 2])]
+    listed: MemorySink[int] = MemorySink()
+    BatchRunner(InProcessExecutor()).run(_jobs(4), listed)
+    assert results_of(sink.outcomes) == results_of(listed.outcomes)
+
+
+class Held(Scripted):
+    """Runs batches in process; the futures of the jobs whose first seed is in ``hold`` stay
+    pending until :meth:`release`."""
+
+    def __init__(self, hold: set[int]) -> None:
+        super().__init__({})
+        self.hold, self.held = hold, []
+
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        if batch.runs[0].seed not in self.hold:
+            return super().submit(batch)
+        self.submits.append(batch.runs[0].seed)
+        fut: futures.Future[BatchOutcome] = futures.Future()
+        self.held.append((fut, batch))
+        return fut
+
+    def release(self) -> None:
+        for fut, batch in self.held:
+            fut.set_result(run_batch(batch))
+
+
+def test_a_lazy_source_is_drawn_ahead_of_a_full_window():
+    """With the window full the runner still draws (the next request is chosen while the
+    batches in flight run) and queues what it drew until a slot frees."""
+    ex = Held(hold={0})
+    sink: MemorySink[int] = MemorySink()
+    seen: list[list[int]] = []
+
+    def draw():
+        for job in _jobs(3):
+            seen.append(list(ex.submits))
+            yield job
+        ex.release()  # every draw is over before job 0 ends
+
+    report = BatchRunner(ex, window=1).run(draw(), sink)
+    assert seen == [[], [0], [0]]  # jobs 1 and 2 drawn while job 0 held the only slot
+    assert ex.submits == [0, 2, 4] and report.stored == 3
+    assert [r["seed"] for r in results_of(sink.outcomes)] == [0, 1, 2, 3, 4, 5]
+
+
+def test_a_failed_group_is_not_drawn_on():
+    """A batch that used up its attempts drops its group: the later jobs of that group drawn
+    from a lazy source are never submitted; the other groups run."""
+    err = ObjectiveError("objective raised at seed 0: RuntimeError: diverged")
+    ex = Scripted({0: [err]})
+    sink: MemorySink[tuple[int, int]] = MemorySink()
+    failed: list[tuple[int, int]] = []
+
+    def draw():
+        for g in range(2):
+            for b in range(3):
+                seed = 10 * g + b
+                yield Job((g, b), Batch.repeat(_square, [0.5], [1.0], [seed]))
+
+    report = BatchRunner(ex, attempts=1).run(draw(), sink, group=lambda key: key[0],
+                                             on_failed=lambda key, exc: failed.append(key))
+    assert failed == [(0, 0)] and ex.submits == [0, 10, 11, 12]
+    assert sorted(sink.outcomes) == [(1, 0), (1, 1), (1, 2)] and report.stored == 3

@@ -177,3 +177,31 @@ def test_parallel_study_resumes_after_a_shutdown_mid_batch(tmp_path) -> None:
     assert len(g) == len(r) == StudySpec.model_validate(spec).total_evaluations
     assert [e.value for e in g] == [e.value for e in r]
     assert [list(e.variables.values()) for e in g] == [list(e.request.z) for e in r]
+
+
+@pytest.mark.timeout(300)
+def test_the_orchestrator_dispatches_each_request_of_a_batch_as_it_is_chosen(tmp_path) -> None:
+    """With an in-process executor a batch's runs end inside ``submit``, so when each request
+    of a batch is dispatched as the driver chooses it, each evaluation is stored before the
+    next one is even opened (dispatching once the whole batch is chosen would open all four
+    of a batch first). The study is run_study's, position by position."""
+    from ctxcore.executors import InProcessExecutor
+
+    sp = StudySpec.model_validate(_parallel_spec(3, "streamed"))
+    ref = ctxcore.run_study(sp, executor=InProcessExecutor())
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'ctx.db'}", workers=0,
+                        resume_on_start=False)
+    rt = start_runtime(settings, scan_orphans=False)
+    try:
+        sid = rt.service.create(sp).id
+        _wait_done(rt, [sid])
+        assert rt.service.get(sid).status == "completed"
+        rows = sorted(rt.orchestrator.store.all_evaluations(sid), key=lambda r: r.id)
+    finally:
+        rt.close()
+    assert len(rows) == sp.total_evaluations == 2 + 4 * 2
+    assert all(a.finished_at <= b.started_at for a, b in zip(rows, rows[1:], strict=False))
+    assert [(r.outer, r.inner) for r in rows] == \
+        [(e.request.outer, e.request.inner) for e in ref.evaluations]
+    assert [r.z for r in rows] == [list(e.request.z) for e in ref.evaluations]
+    assert [r.value for r in rows] == [e.value for e in ref.evaluations]

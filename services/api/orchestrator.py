@@ -24,7 +24,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -260,7 +260,7 @@ class StudyRunner(threading.Thread):
                 status = "running"  # paused and resumed during the last evaluation: go on
             if status != "running":
                 return  # paused or cancelled (or failed by another hand)
-            if not driver.ask_batch():  # sequential specs: a batch of one request
+            if driver.done:
                 self.store.transition(self.study_id, ("running",), "completed")
                 return
             finished, best = self._evaluate(spec, driver, objective, best)
@@ -278,26 +278,14 @@ class StudyRunner(threading.Thread):
     # -- the evaluations of one batch (one request for sequential specs) -------------------
     def _evaluate(self, spec: StudySpec, driver: StudyDriver, objective: ObjectiveHandle,
                   best: float | None) -> tuple[bool, float | None]:
-        """Open every untold request of the driver's batch, dispatch all their simulation
-        batches at once (one :class:`BatchRunner` run, its window), and store and tell each
+        """Open every untold request of the driver's batch as the driver chooses it
+        (:meth:`StudyDriver.stream`) and dispatch its simulation batches at once, while the
+        next request is chosen (one :class:`BatchRunner` run, its window); store and tell each
         evaluation the moment its last batch is stored (the driver refits after the last). A
         batch that fails on every attempt fails its own evaluation only. ``(told, best value
         so far)``; ``told`` is false when interrupted or the lease was lost."""
         states: list[_Open] = []
         base = len(driver.history)
-        for i, req in enumerate(driver.untold):
-            batches = split_batches(req.seeds, spec.objective.batch_size)
-            opened = self.store.open_evaluation(
-                self.study_id, base + i, req.outer, req.inner, req.kind, list(req.z),
-                list(req.theta), list(req.seeds), batches, owner=self.orch.owner,
-                epoch=self.epoch)
-            if opened is None:  # the lease was lost: stop driving
-                return False, best
-            eval_id, rows = opened
-            results = {b: list(r.results or []) for b, r in rows.items() if r.status == "done"}
-            states.append(_Open(req, eval_id, batches, results,
-                                {r.worker for r in rows.values()
-                                 if r.status == "done" and r.worker}))
         state = {"best": best, "lost": False}
         told: set[int] = set()
 
@@ -313,17 +301,35 @@ class StudyRunner(threading.Thread):
         def failed(key: tuple[int, int], exc: RunFailed) -> None:
             complete(key[0], error=request_failure(key, exc))
 
-        for i, st in enumerate(states):  # every batch stored before a restart: tell it now
-            if len(st.results) == len(st.batches):
-                complete(i)
-        todo = [Job((i, b), Batch.repeat(objective, st.req.z, st.req.theta, seeds))
-                for i, st in enumerate(states) if i not in told
-                for b, seeds in enumerate(st.batches) if b not in st.results]
-        report = self.batch_runner.run(todo, _BatchSink(self, states, complete),
+        def jobs() -> Iterator[Job[tuple[int, int]]]:
+            for i, req in enumerate(driver.stream()):
+                batches = split_batches(req.seeds, spec.objective.batch_size)
+                opened = self.store.open_evaluation(
+                    self.study_id, base + i, req.outer, req.inner, req.kind, list(req.z),
+                    list(req.theta), list(req.seeds), batches, owner=self.orch.owner,
+                    epoch=self.epoch)
+                if opened is None:  # the lease was lost: stop driving
+                    state["lost"] = True
+                    self.interrupt("lease lost")
+                    return
+                eval_id, rows = opened
+                results = {b: list(r.results or []) for b, r in rows.items()
+                           if r.status == "done"}
+                st = _Open(req, eval_id, batches, results,
+                           {r.worker for r in rows.values() if r.status == "done" and r.worker})
+                states.append(st)
+                if len(st.results) == len(st.batches):  # every batch stored before a restart
+                    complete(i)
+                    continue
+                for b, seeds in enumerate(batches):
+                    if b not in st.results:
+                        yield Job((i, b), Batch.repeat(objective, req.z, req.theta, seeds))
+
+        report = self.batch_runner.run(jobs(), _BatchSink(self, states, complete),
                                        on_failed=failed, group=by_request)
-        if report.interrupted:
+        if report.interrupted or state["lost"]:
             return False, state["best"]
-        return not state["lost"], state["best"]
+        return True, state["best"]
 
     def _tell(self, spec: StudySpec, driver: StudyDriver, st: _Open, error: str | None,
               best: float | None) -> tuple[bool, float | None]:
