@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -143,6 +144,9 @@ def main() -> None:
                        help="the record of runs (JSON lines; runs in it are skipped)")
     args = ap.parse_args()
     path = args.runs
+    # a plain `kill` must still stop the worker this run started (run_one's finally): left
+    # running, it would take the next run's tasks from the same Redis database
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.cmd == "run":
         os.environ.setdefault("CTX_LOG_LEVEL", "warning")
         for setting in args.setting:
