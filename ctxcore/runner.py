@@ -26,6 +26,7 @@ returns ``interrupted`` at once, leaving the batches in flight to the executor.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import time
 from collections import deque
@@ -132,6 +133,10 @@ class _InFlight(Generic[K]):
     started: float | None = None
 
 
+#: Batches in flight up to which the runner polls them after every draw of a lazy source.
+DRAW_POLL_FLIGHT = 256
+
+
 class _Stopped(Exception):
     """``should_stop()`` became true while waiting for the executor."""
 
@@ -165,7 +170,9 @@ class BatchRunner:
         ``jobs`` may be lazy (a generator whose ``next()`` chooses the next request): it is
         drawn one job per turn of the loop, between polls of the batches in flight, and
         ahead of the window, so that the draws overlap the runs and every result is stored
-        as it arrives.
+        as it arrives. With more than ``DRAW_POLL_FLIGHT`` batches in flight the polls
+        between draws are at most one per ``poll`` seconds (each poll looks at every batch
+        in flight).
 
         Raises :class:`RunFailed` when a batch used up its attempts, unless ``on_failed`` is
         given: then ``on_failed(key, error)`` is called, the queued and in-flight jobs of the
@@ -182,6 +189,7 @@ class BatchRunner:
         report = RunReport()
         window = self.window or sys.maxsize
         dropped: set[Hashable] = set()  # groups failed by one of their batches (on_failed)
+        polled = -math.inf  # when the batches in flight were last polled
         try:
             while queue or flight or drawing:
                 if drawing:
@@ -197,6 +205,10 @@ class BatchRunner:
                         report.interrupted = True
                         return report
                     continue
+                if drawing and len(flight) > DRAW_POLL_FLIGHT and \
+                        time.monotonic() - polled < self.poll:
+                    continue  # many in flight: a poll per draw would be quadratic
+                polled = time.monotonic()
                 done, _ = futures.wait(list(flight), timeout=0 if drawing else self.poll,
                                        return_when=futures.FIRST_COMPLETED)
                 if self._stopping():

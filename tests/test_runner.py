@@ -396,3 +396,32 @@ def test_a_failed_group_is_not_drawn_on():
                                              on_failed=lambda key, exc: failed.append(key))
     assert failed == [(0, 0)] and ex.submits == [0, 10, 11, 12]
     assert sorted(sink.outcomes) == [(1, 0), (1, 1), (1, 2)] and report.stored == 3
+
+
+def test_drawing_past_many_batches_in_flight_does_not_poll_them_after_every_draw(monkeypatch):
+    """20,000 one-run jobs drawn lazily while every batch stays in flight (held until the
+    last draw): beyond DRAW_POLL_FLIGHT in flight the runner polls at most once per ``poll``,
+    so the polls stay far below one per draw (each looks at every batch: quadratic)."""
+    import ctxcore.runner as runner_mod
+
+    n = 20_000
+    ex = Held(hold=set(range(n)))
+    waits = []
+    real_wait = futures.wait
+
+    def counting_wait(fs, *args, **kwargs):
+        waits.append(len(fs))
+        return real_wait(fs, *args, **kwargs)
+
+    monkeypatch.setattr(runner_mod.futures, "wait", counting_wait)
+
+    def draw():
+        for i in range(n):
+            yield Job(i, Batch.repeat(_square, [0.5], [1.0], [i]))
+        ex.release()
+
+    sink: MemorySink[int] = MemorySink()
+    report = BatchRunner(ex).run(draw(), sink)
+    assert report.stored == n and len(ex.submits) == n
+    assert runner_mod.DRAW_POLL_FLIGHT < len(waits) < 2_000  # one per draw would be 20,000
+    assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(n))
