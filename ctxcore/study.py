@@ -117,7 +117,6 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
     the evaluations in request order."""
     t0 = time.perf_counter()
     drawn: list[Request] = []
-    splits: list[list[list[int]]] = []
     done: dict[int, Evaluation] = {}
 
     def finish(ev: Evaluation, i: int) -> None:
@@ -126,7 +125,7 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
             on_done(ev)
 
     def complete(i: int) -> None:
-        runs = results_of({b: sink.outcomes[(i, b)] for b in range(len(splits[i]))})
+        runs = results_of({b: sink.outcomes[(i, b)] for b in range(sink.sizes[i])})
         finish(Evaluation(drawn[i], aggregate(runs), runs, "done", None,
                           time.perf_counter() - t0), i)
 
@@ -139,9 +138,9 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
     def jobs() -> Iterator[Job[tuple[int, int]]]:
         for i, req in enumerate(requests):
             drawn.append(req)
-            splits.append(split_batches(req.seeds, batch_size))
-            sink.sizes.append(len(splits[i]))
-            for b, seeds in enumerate(splits[i]):
+            batches = split_batches(req.seeds, batch_size)
+            sink.sizes.append(len(batches))
+            for b, seeds in enumerate(batches):
                 yield Job((i, b), Batch.repeat(objective, req.z, req.theta, seeds))
 
     runner.run(jobs(), sink, on_failed=failed, group=by_request)
