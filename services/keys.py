@@ -10,7 +10,9 @@
 
 A pending task whose node's heartbeat has expired was lost with its worker: the client fails it
 (:class:`~ctxcore.errors.WorkerLost`), and the batch runner resubmits it, without waiting for
-Redis's visibility timeout (6 h by default) to redeliver it.
+Redis's visibility timeout (6 h by default) to redeliver it. So is a pending task that a worker
+took from the broker (it is in kombu's unacknowledged messages) and has had no node record for
+:data:`HEARTBEAT_TTL` seconds: its host died between taking it and recording it.
 """
 
 from __future__ import annotations

@@ -228,6 +228,96 @@ def test_lost_worker_host_is_resubmitted_within_a_minute(pg_url: str, broker: st
         assert 0 < delay < 60, (started, killed_at)
 
 
+# -- 1c. a worker host lost between taking a task and recording it ------------------------
+#: A consumer of the broker's queue exactly as a worker's (kombu, acknowledged late): it takes
+#: one task message, says so, and holds it without recording its node, as a host that died in
+#: that moment.
+TAKER = """
+import sys, time
+from kombu import Connection
+with Connection(sys.argv[1]) as conn:
+    msg = conn.SimpleQueue("celery", no_ack=False).get(timeout=60)
+    print(msg.headers["id"], flush=True)
+    time.sleep(600)
+"""
+
+
+@pytest.mark.timeout(150)
+def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
+        broker: str, process_group, tmp_path: Path) -> None:  # noqa: F811
+    """A worker host can die after taking a task's message from Redis and before recording its
+    node, and so unseen by its heartbeat (it happened in CI: the study waited for the 6 h
+    visibility timeout). A consumer takes batch ``a`` and its process group is SIGKILLed; batch
+    ``b`` then waits in the queue with no worker. ``a`` is failed as lost (``WorkerLost``, not
+    before ``HEARTBEAT_TTL``) and resubmitted, ``b`` is never failed however long it waits; a
+    worker started then runs both, each stored once with the values of an undisturbed run."""
+    import threading
+
+    from kombu.transport.redis import Channel
+
+    from ctxcore.executors import run_batch
+    from ctxcore.objectives.registry import ObjectiveHandle
+    from ctxcore.runner import BatchRunner, Job, MemorySink
+    from services.api.executors import UNACKED_KEY, CeleryExecutor
+    from services.keys import HEARTBEAT_TTL
+
+    assert UNACKED_KEY == Channel.unacked_key  # the hash kombu keeps taken messages in
+    objective = ObjectiveHandle(f"{MODULE}:slow", {})
+    batches = {"a": Batch.repeat(objective, (0.3,), (1.0,), [1, 2]),
+               "b": Batch.repeat(objective, (-0.2,), (0.5,), [1, 2])}
+    taker_log = tmp_path / "taker.log"
+    taker = start_process([str(ROOT / ".venv/bin/python"), "-c", TAKER, broker], ENV, taker_log)
+    process_group.append(taker)
+    times: dict[str, float] = {}
+
+    class Sink(MemorySink[str]):
+        def attempt_failed(self, key: str, attempt: int, reason: str) -> None:
+            times.setdefault(f"failed {key}", time.monotonic())
+            super().attempt_failed(key, attempt, reason)
+
+    def jobs() -> Iterator[Job[str]]:
+        yield Job("a", batches["a"])
+        wait_for(lambda: taker_log.read_text().strip() or taker.poll() is not None, 60,
+                 "the consumer to take batch a")
+        assert taker.poll() is None, taker_log.read_text()
+        kill(taker)
+        times["killed"] = time.monotonic()
+        yield Job("b", batches["b"])
+
+    sink = Sink()
+    executor = CeleryExecutor(broker)
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            BatchRunner(executor, attempts=3).run(jobs(), sink)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by the test
+            errors.append(exc)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        wait_for(lambda: "failed a" in times or errors, 60, "batch a to be failed as lost")
+        assert not errors, errors
+        # b has waited in the queue as long as a was held: give it one more full window
+        time.sleep(max(0.0, times["killed"] + HEARTBEAT_TTL + 6 - time.monotonic()))
+        assert [(k, n) for k, n, _ in sink.failures] == [("a", 1)]
+        assert "stopped before recording it" in sink.failures[0][2]
+        assert sink.outcomes == {}
+        process_group.append(start_worker(broker, tmp_path / "worker.log"))
+        thread.join(60)
+        assert not thread.is_alive() and not errors, errors
+    finally:
+        executor.close()
+    delay = times["failed a"] - times["killed"]
+    print(f"batch a failed as lost {delay:.1f} s after its consumer was killed")  # for the docs
+    assert HEARTBEAT_TTL <= delay < 60
+    assert sink.attempts == {"a": 2, "b": 1}
+    assert [(k, n) for k, n, _ in sink.failures] == [("a", 1)]
+    for key, batch in batches.items():
+        assert sink.outcomes[key].runs == run_batch(batch).runs
+
+
 # -- 2. the API process dies mid-study ---------------------------------------------------------
 @pytest.mark.timeout(180)
 def test_killed_api_process_resumes_from_sql(pg_url: str, process_group,  # noqa: F811

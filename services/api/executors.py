@@ -76,7 +76,8 @@ class CeleryExecutor(Executor):
     pending tasks are remembered; once it answers again those whose result is not there fail
     with :class:`BatchLost` (resubmitted without counting). A cancelled future revokes its task.
     Every 5 s the pending tasks' worker nodes are checked against their heartbeats
-    (``services/keys.py``): the tasks of a lost worker host fail with :class:`WorkerLost`.
+    (``services/keys.py``): the tasks of a lost worker host fail with :class:`WorkerLost`, and
+    so do those a worker took from a Redis broker and died before recording.
     """
 
     def __init__(self, broker_url: str, backend_url: str | None = None, *,
@@ -93,6 +94,10 @@ class CeleryExecutor(Executor):
         if not isinstance(self.backend, RedisBackend):
             raise ValueError(f"the result backend must be Redis (CTX_RESULT_BACKEND=redis://...), "
                              f"got {type(self.backend).__name__}")
+        #: The broker's Redis client (``None`` for another transport), and when each pending
+        #: task was first seen fetched by a worker with no node record (``_check_liveness``).
+        self._broker = _redis_broker(broker_url, backend_url, self.backend)
+        self._unrecorded: dict[str, float] = {}
         self.parallelism = parallelism
         #: Per-task limits sent with each task: ``soft_time_limit`` raises in the task (the
         #: batch fails with "SoftTimeLimitExceeded"), ``time_limit`` kills the worker child.
@@ -264,30 +269,60 @@ class CeleryExecutor(Executor):
                 self._handle(task_id, data, pubsub)
 
     def _check_liveness(self) -> None:
-        """Fail the pending tasks whose worker node stopped its heartbeat (services/keys.py):
-        a lost worker host, found within ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds."""
+        """Fail the pending tasks lost with their worker host (a :class:`WorkerLost`, found
+        within about ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds):
+
+        * those whose worker node (``services/keys.py``) stopped its heartbeat;
+        * those a worker fetched from a Redis broker and never recorded: the host died in the
+          moment between taking the message and recording its node. Such a task sits in the
+          broker's unacknowledged messages (kombu's ``unacked`` hash) with no node record; a
+          live worker records it within milliseconds, so one seen so for ``HEARTBEAT_TTL``
+          seconds is lost. Without this it waited for the visibility timeout (6 h).
+        """
         with self._lock:
             ids = list(self._pending)
         if not ids:
+            self._unrecorded.clear()
             return
         client = self.backend.client
         nodes = {t: n.decode() for t, n in zip(ids, client.mget([node_key(t) for t in ids]),
                                                 strict=True) if n is not None}
+        lost: list[tuple[str, str]] = []
         names = sorted(set(nodes.values()))
-        if not names:
-            return
-        alive = {n for n, a in zip(names, client.mget([alive_key(n) for n in names]),
-                                   strict=True) if a is not None}
-        lost = [(t, n) for t, n in nodes.items() if n not in alive]
-        for task_id, node in lost:
+        if names:
+            alive = {n for n, a in zip(names, client.mget([alive_key(n) for n in names]),
+                                       strict=True) if a is not None}
+            lost = [(t, f"worker {n} stopped its heartbeat (lost for more than "
+                        f"{HEARTBEAT_TTL} s)") for t, n in nodes.items() if n not in alive]
+        lost += [(t, f"a worker fetched it from the broker and stopped before recording it "
+                     f"(unrecorded for {HEARTBEAT_TTL} s)")
+                 for t in self._fetched_unrecorded([t for t in ids if t not in nodes])]
+        for task_id, reason in lost:
             with self._lock:
                 fut = self._pending.pop(task_id, None)
             self._requests.put(("revoke", task_id))  # its redelivery, hours later, is skipped
             if fut is not None and not fut.done():
-                log.warning("task %s lost with worker %s (no heartbeat for %d s)", task_id, node,
-                            HEARTBEAT_TTL)
-                fut.set_exception(WorkerLost(f"worker {node} stopped its heartbeat (lost "
-                                             f"for more than {HEARTBEAT_TTL} s)"))
+                log.warning("task %s lost: %s", task_id, reason)
+                fut.set_exception(WorkerLost(reason))
+
+    def _fetched_unrecorded(self, ids: list[str]) -> list[str]:
+        """Of ``ids`` (pending, no node record), those seen in the broker's unacknowledged
+        messages, with no node record, for ``HEARTBEAT_TTL`` seconds (timed on this client's
+        clock: worker clocks may differ). A broker that is not Redis has no such state (AMQP
+        requeues a dead consumer's messages itself)."""
+        if self._broker is None or not ids:
+            self._unrecorded.clear()
+            return []
+        try:
+            fetched = _task_ids(self._broker.hvals(UNACKED_KEY))
+        except Exception as exc:  # noqa: BLE001 - the broker's outage is the runner's business
+            if not _is_connection_error(exc):
+                raise
+            log.warning("broker unreachable for the liveness check: %s", exc)
+            return []
+        now = time.monotonic()
+        self._unrecorded = {t: self._unrecorded.get(t, now) for t in ids if t in fetched}
+        return [t for t, since in self._unrecorded.items() if now - since >= HEARTBEAT_TTL]
 
     def _fail_lost(self, ids: set[str]) -> None:
         with self._lock:
@@ -325,6 +360,33 @@ class CeleryExecutor(Executor):
                                         float(payload.get("seconds") or 0.0)))
         else:
             fut.set_exception(RuntimeError(f"task {task_id} {state}: {payload!r}"))
+
+
+#: kombu's Redis transport keeps each message a consumer fetched and has not acknowledged in
+#: this hash (delivery tag → ``[message, exchange, routing key]``) until it is acknowledged.
+UNACKED_KEY = "unacked"
+
+
+def _redis_broker(broker_url: str, backend_url: str | None, backend: Any) -> Any:
+    """A client of the broker when it is Redis (the backend's own when they are one URL)."""
+    if broker_url.partition("://")[0] not in ("redis", "rediss", "unix"):
+        return None
+    if backend_url in (None, broker_url):
+        return backend.client
+    import redis
+
+    return redis.Redis.from_url(broker_url, socket_timeout=5, socket_connect_timeout=5)
+
+
+def _task_ids(messages: list[bytes]) -> set[str]:
+    """The Celery task ids of raw kombu messages (protocol 2: the id is a header)."""
+    ids = set()
+    for raw in messages:
+        try:
+            ids.add(json.loads(raw)[0]["headers"]["id"])
+        except (ValueError, KeyError, IndexError, TypeError):
+            continue  # not a Celery task message
+    return ids
 
 
 def build_executor(settings: Settings) -> Executor:

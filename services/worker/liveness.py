@@ -42,5 +42,6 @@ def _stop_heartbeat(**_: Any) -> None:
 def _record_node(request: Any = None, **_: Any) -> None:
     try:
         app.backend.client.set(node_key(request.id), request.hostname, ex=NODE_TTL)
-    except Exception as exc:  # noqa: BLE001 - a lost record only delays detection
+    except Exception as exc:  # noqa: BLE001 - the client then counts the task lost after
+        # HEARTBEAT_TTL and resubmits it: run twice, stored once (by its key)
         log.warning("node of task %s not recorded: %s", getattr(request, "id", "?"), exc)
