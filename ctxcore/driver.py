@@ -709,9 +709,19 @@ class StudyDriver:
             if returns == "best_observed":
                 return self.surrogate.best_observed(j)
             if returns == "best_evaluated_mean":
-                return self.surrogate.best_evaluated_mean(j, list(self.constraints.values()),
-                                                          self.spec.inner.delta)
+                continuity = self.spec.inner.continuity
+                return self.surrogate.best_evaluated_mean(
+                    j, list(self.constraints.values()), self.spec.inner.delta,
+                    near=self._policy_z(theta) if continuity > 0 else None,
+                    tolerance=continuity)
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
+
+    def _policy_z(self, theta: np.ndarray) -> np.ndarray | None:
+        """The current policy's z at ``theta`` (``μ_s``, fitted on the solutions before this
+        one), ``None`` before its first fit."""
+        if self.solution_model.n == 0 or self.solution_model.params is None:
+            return None
+        return self.solution_model.posterior(np.atleast_2d(theta))[0][0]
 
     def _publish(self) -> None:
         art = self.solution_model.export(version=self.policy_version, study_id=self.study_id)

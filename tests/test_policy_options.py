@@ -581,6 +581,65 @@ def test_constrained_recommendation_is_feasible_with_probability_1_minus_delta()
     assert target.best_evaluated_mean(0, [far], delta=0.05)[0] == pytest.approx(2.0)
 
 
+def test_continuity_picks_the_near_equal_candidate_nearest_the_policy():
+    """Two near-equal optima far apart (f peaks 1.00 at z = −0.5 and 0.98 at z = 1.5): with
+    ``near`` and a tolerance, z* is the candidate nearest ``near`` among those within the
+    tolerance of the best posterior mean, by brute force over the closed-form posterior mean
+    at the evaluated points; a tolerance below the gap, or no ``near``, keeps the best; an
+    infeasible candidate is never chosen however near."""
+    from ctxcore.models.surrogate import ConstraintModel
+
+    zs = np.linspace(-1, 2, 13)
+    yvar = np.full(len(zs), 1e-4)
+    s, g = Surrogate(VARS, CTX, noise="known"), Surrogate(VARS, CTX)
+    for z in zs:
+        s.add(np.array([z]), np.array([1.0]),
+              max(1.0 - 4 * (z + 0.5) ** 2, 0.98 - 4 * (z - 1.5) ** 2), 0, yvar=1e-4)
+        g.add(np.array([z]), np.array([1.0]), z, 0)
+    s.fit(0)
+    g.fit(0)
+    mu, _ = closed_form_posterior(s, yvar, np.array(s.X))
+
+    def brute(near: float, tol: float) -> float:
+        pool = [i for i in range(len(zs)) if mu[i] >= mu.max() - tol]
+        return zs[min(pool, key=lambda i: (abs(zs[i] - near), -mu[i]))]
+
+    assert s.best_evaluated_mean(0)[0] == pytest.approx(-0.5)
+    for near, tol in [(1.4, 0.1), (1.4, 0.005), (0.4, 0.1), (1.9, 0.5), (-1.0, 0.1)]:
+        got = s.best_evaluated_mean(0, near=np.array([near]), tolerance=tol)[0]
+        assert got == pytest.approx(brute(near, tol)), (near, tol)
+    assert s.best_evaluated_mean(0, near=np.array([1.4]), tolerance=0.1)[0] == pytest.approx(1.5)
+    assert s.best_evaluated_mean(0, near=np.array([1.4]), tolerance=0.005)[0] == \
+        pytest.approx(-0.5)
+    assert s.best_evaluated_mean(0, near=None, tolerance=0.1)[0] == pytest.approx(-0.5)
+    # g = z <= 1: the peak at 1.5 is infeasible, so the feasible best stays
+    c = ConstraintModel(g, "<=", 1.0)
+    assert s.best_evaluated_mean(0, [c], near=np.array([1.4]), tolerance=0.1)[0] == \
+        pytest.approx(-0.5)
+
+
+def test_continuity_option_needs_best_evaluated_mean_and_zero_changes_nothing():
+    with pytest.raises(ValueError, match="inner.continuity .* needs inner.returns "
+                                         "'best_evaluated_mean'"):
+        spec(inner={"continuity": 0.1})
+    base = spec(inner={"returns": "best_evaluated_mean"})
+    off = spec(inner={"returns": "best_evaluated_mean", "continuity": 0.0})
+    on = spec(inner={"returns": "best_evaluated_mean", "continuity": 10.0})
+    f = get("synthetic.quadratic1d")
+    a, b, c = run_study(base, objective=f), run_study(off, objective=f), \
+        run_study(on, objective=f)
+    assert [e.value for e in a.evaluations] == [e.value for e in b.evaluations]
+    assert a.solutions == b.solutions
+    # a tolerance above every gap: each z* after the first policy is the evaluated point of
+    # its context nearest the policy's z there (the first solution has no policy to follow)
+    for sol in c.solutions:
+        assert sol.z[0] in [e.request.z[0] for e in c.evaluations if e.outer == sol.outer]
+    assert c.solutions[0] == a.solutions[0]
+    # replayed from its values alone (every fit and recommendation again), the same solutions
+    obs = [Observation(e.request, e.value, e.variance) for e in c.evaluations]
+    assert StudyDriver.restore(on, obs).solutions == c.solutions
+
+
 def test_quantile_aggregate_matches_normal_theory_and_bounds_the_tail():
     """The normal quantile ``mean + Φ⁻¹(p)·sd`` and its delta-method variance, against
     scipy's quantile and a Monte Carlo of the estimator over 20,000 evaluations of 20 runs."""
