@@ -177,6 +177,11 @@ class Executor(ABC):
     def close(self) -> None:
         """Release the workers; pending futures are cancelled."""
 
+    def capacity(self) -> int:
+        """How many batches can run at once right now (the live worker processes of a remote
+        executor); by default :attr:`parallelism`. Callers share it out between studies."""
+        return self.parallelism
+
     def abandon(self, fut: futures.Future[BatchOutcome]) -> None:
         """The runner gave up on this batch (it ran past its timeout): stop it if possible.
         By default the future is cancelled (a batch that has not started never runs)."""

@@ -150,14 +150,16 @@ class BatchRunner:
         attempts: attempts per batch before the run fails (≥ 1).
         timeout: seconds a started batch may run before its attempt counts as failed
             (``None``: no limit).
-        window: most batches in flight at once (``None``: all of them).
+        window: most batches in flight at once (``None``: all of them), or a function giving
+            it, read at every turn (a share of the workers that changes as studies start and
+            end, and as workers come and go; at least 1).
         should_stop: polled every ``poll`` seconds; true interrupts the run.
     """
 
     executor: Executor
     attempts: int = 3
     timeout: float | None = None
-    window: int | None = None
+    window: int | Callable[[], int] | None = None
     should_stop: Callable[[], bool] | None = None
     poll: float = 0.2
 
@@ -187,7 +189,6 @@ class BatchRunner:
         queue: deque[Job[K]] = deque()
         flight: dict[futures.Future[BatchOutcome], _InFlight[K]] = {}
         report = RunReport()
-        window = self.window or sys.maxsize
         dropped: set[Hashable] = set()  # groups failed by one of their batches (on_failed)
         polled = -math.inf  # when the batches in flight were last polled
         try:
@@ -198,6 +199,7 @@ class BatchRunner:
                         drawing = False
                     elif group(job.key) not in dropped:
                         queue.append(job)
+                window = self._window()
                 while queue and len(flight) < window:
                     self._submit(queue.popleft(), sink, flight, counted=True)
                 if not flight:  # nothing to wait for: draw on (or end the loop)
@@ -262,6 +264,11 @@ class BatchRunner:
         finally:
             for fut in flight:
                 fut.cancel()
+
+    def _window(self) -> int:
+        if callable(self.window):
+            return max(1, int(self.window()))
+        return self.window or sys.maxsize
 
     def _stopping(self) -> bool:
         return self.should_stop is not None and bool(self.should_stop())

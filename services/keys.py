@@ -5,7 +5,11 @@
   :data:`SHARED_TTL` seconds.
 * ``ctx-alive-NODE``: a worker's heartbeat, rewritten every :data:`HEARTBEAT` seconds by the
   worker's main process and expiring after :data:`HEARTBEAT_TTL`: a worker host that died (its
-  whole process group killed, its machine gone) stops rewriting it.
+  whole process group killed, its machine gone) stops rewriting it. Its value is the worker's
+  number of processes (``-c``).
+* ``ctx-workers``: a hash of every worker node that beat lately → its number of processes, so
+  that a client counts the live worker processes without scanning the keyspace (a node whose
+  heartbeat expired is dropped from it by the client that finds it so).
 * ``ctx-node-TASK``: the worker node that received a task (written when the task reaches it).
 
 A pending task whose node's heartbeat has expired was lost with its worker: the client fails it
@@ -21,6 +25,7 @@ SHARED_PREFIX = "ctx-shared-"
 SHARED_TTL = 7 * 24 * 3600
 
 ALIVE_PREFIX = "ctx-alive-"
+WORKERS_KEY = "ctx-workers"
 NODE_PREFIX = "ctx-node-"
 #: Seconds between two heartbeats of a worker.
 HEARTBEAT = 5.0

@@ -425,3 +425,63 @@ def test_drawing_past_many_batches_in_flight_does_not_poll_them_after_every_draw
     assert report.stored == n and len(ex.submits) == n
     assert runner_mod.DRAW_POLL_FLIGHT < len(waits) < 2_000  # one per draw would be 20,000
     assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(n))
+
+
+class Manual(InProcessExecutor):
+    """Every batch stays pending until the test finishes it (``finish``); records how many
+    were in flight at each submission."""
+
+    def __init__(self) -> None:
+        self.pending: list[tuple[futures.Future[BatchOutcome], Batch]] = []
+        self.flight_at_submit: list[int] = []
+        self.done = 0
+        self.lock = threading.Lock()
+
+    def submit(self, batch: Batch) -> futures.Future[BatchOutcome]:
+        fut: futures.Future[BatchOutcome] = futures.Future()
+        with self.lock:
+            self.flight_at_submit.append(len(self.pending) - self.done + 1)
+            self.pending.append((fut, batch))
+        return fut
+
+    def finish(self, k: int) -> None:
+        with self.lock:
+            todo = self.pending[self.done:self.done + k]
+            self.done += len(todo)
+        for fut, batch in todo:
+            fut.set_result(run_batch(batch))
+
+
+def test_a_window_function_is_read_at_every_turn():
+    """``window=f``: never more than ``f()`` batches in flight, and ``f`` is read again as the
+    runner turns: a share that grows lets more in at once, one that shrinks lets none in
+    until the flight is below it (a study's share of the workers as studies come and go)."""
+    ex, share = Manual(), [3]
+    sink: MemorySink[int] = MemorySink()
+    done = threading.Event()
+    thread = threading.Thread(target=lambda: (BatchRunner(ex, window=lambda: share[0], poll=0.01)
+                                              .run(_jobs(12), sink), done.set()), daemon=True)
+
+    def submitted(n: int) -> None:
+        deadline = time.monotonic() + 30
+        while len(ex.pending) < n:
+            assert time.monotonic() < deadline, (len(ex.pending), n)
+            time.sleep(0.005)
+        time.sleep(0.1)  # nothing more may come in meanwhile
+        assert len(ex.pending) == n
+
+    thread.start()
+    submitted(3)
+    share[0] = 6
+    submitted(6)
+    share[0] = 2
+    ex.finish(3)  # 3 in flight, above the share of 2: none submitted
+    submitted(6)
+    ex.finish(2)  # 1 in flight: one more
+    submitted(7)
+    while not done.is_set():  # the rest one share at a time
+        ex.finish(1)
+        time.sleep(0.02)
+    thread.join(10)
+    assert ex.flight_at_submit == [1, 2, 3, 4, 5, 6, 2] + [2] * 5
+    assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(24))

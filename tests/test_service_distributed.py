@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import httpx
 import pytest
@@ -103,3 +104,30 @@ def test_serve_and_worker_processes(tmp_path, redis_broker: str, celery_worker, 
         assert local.version == 2
         assert local.predict([0.4]).mean[0] == pytest.approx(answer["variables"]["z"])
         assert local.refresh() is False
+
+
+@pytest.mark.timeout(60)
+def test_celery_capacity_counts_the_live_worker_processes(redis_broker: str,  # noqa: F811
+                                                          celery_worker) -> None:  # noqa: F811
+    """The executor's capacity is the sum of ``-c`` over the workers whose heartbeat is
+    current: the fixture's ``ctx worker -c 2`` counts 2; a registered worker whose heartbeat
+    expired (a lost host) counts nothing and is dropped from the registry."""
+    import redis
+
+    from services.api.executors import CeleryExecutor
+    from services.keys import HEARTBEAT, WORKERS_KEY
+
+    client = redis.Redis.from_url(redis_broker)
+    deadline = time.monotonic() + 3 * HEARTBEAT  # the fixture flushed Redis: its next beat
+    while not client.hlen(WORKERS_KEY):
+        assert time.monotonic() < deadline, "the worker did not register its heartbeat"
+        time.sleep(0.1)
+    client.hset(WORKERS_KEY, "ghost@lost-host", 7)  # registered, no heartbeat
+    ex = CeleryExecutor(redis_broker, parallelism=1)
+    try:
+        assert ex.capacity() == 2
+        names = {n.decode() for n in client.hkeys(WORKERS_KEY)}
+        assert "ghost@lost-host" not in names and len(names) == 1
+        assert next(iter(names)).startswith("test-")
+    finally:
+        ex.close()

@@ -205,3 +205,58 @@ def test_the_orchestrator_dispatches_each_request_of_a_batch_as_it_is_chosen(tmp
         [(e.request.outer, e.request.inner) for e in ref.evaluations]
     assert [r.z for r in rows] == [list(e.request.z) for e in ref.evaluations]
     assert [r.value for r in rows] == [e.value for e in ref.evaluations]
+
+
+def test_fair_share_splits_two_batches_per_worker_process_among_the_studies() -> None:
+    from services.api.orchestrator import fair_share
+
+    assert [fair_share(8, n) for n in (0, 1, 2, 3, 16, 17)] == [16, 16, 8, 6, 1, 1]
+    assert fair_share(0, 1) == 1  # no live worker yet: one batch each, so none waits unseen
+
+
+def _latency_spec(name: str, simulations: int) -> dict:
+    return {
+        "name": name,
+        "objective": {"name": "synthetic.latency", "simulations": simulations, "batch_size": 1,
+                      "params": {"latency": 0.1}},
+        "contexts": [{"name": "t1", "low": 0.0, "high": 2.0},
+                     {"name": "t2", "low": 0.0, "high": 2.0}],
+        "variables": [{"name": "z1", "low": -1.0, "high": 2.0},
+                      {"name": "z2", "low": -1.0, "high": 2.0}],
+        "outer": {"iterations": 1, "initial": 1},
+        "inner": {"iterations": 1, "initial": 1},
+        "seed": 4,
+    }
+
+
+@pytest.mark.timeout(300)
+def test_a_small_study_is_not_queued_behind_a_large_one(tmp_path) -> None:
+    """Study ``big`` submits 100 batches of 0.1 s an evaluation to a 2-process pool; study
+    ``small`` (2 batches an evaluation) is submitted once ``big`` has started. Each keeps at
+    most its share in flight (2 studies, 2 processes: 2 batches each), so ``small`` completes
+    before ``big`` has told its first evaluation. First come, first served, its batches would
+    wait behind the 100 (about 5 s): measured before the share, ``small`` ended after
+    ``big``'s first evaluation. ``small`` is run_study's."""
+    specs = {"big": _latency_spec("big", 100), "small": _latency_spec("small", 2)}
+    ref = ctxcore.run_study(StudySpec.model_validate(specs["small"]))
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'ctx.db'}", workers=2,
+                        resume_on_start=False)
+    rt = start_runtime(settings, scan_orphans=False)
+    try:
+        big = rt.service.create(StudySpec.model_validate(specs["big"])).id
+        _wait_done(rt, [big], until=lambda: rt.service.get(big).progress.simulations >= 4)
+        small = rt.service.create(StudySpec.model_validate(specs["small"])).id
+        _wait_done(rt, [big, small])
+        rows = {k: sorted(rt.orchestrator.store.all_evaluations(i), key=lambda r: r.seq)
+                for k, i in (("big", big), ("small", small))}
+        ended = rt.service.get(small).finished_at
+        statuses = [rt.service.get(i).status for i in (big, small)]
+    finally:
+        rt.close()
+    assert statuses == ["completed", "completed"]
+    naive = lambda t: t.replace(tzinfo=None)  # noqa: E731 - SQLite drops the zone
+    lead = (naive(rows["big"][0].finished_at) - naive(ended)).total_seconds()
+    print(f"small ended {lead:.1f} s before big's first evaluation")
+    assert lead > 0
+    assert [r.value for r in rows["small"]] == [e.value for e in ref.evaluations]
+    assert [r.status for r in rows["big"]] == ["done", "done"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -30,7 +31,14 @@ from ctxcore.executors import (
 )
 from ctxcore.objectives.registry import ObjectiveHandle
 from services.api.settings import Settings
-from services.keys import HEARTBEAT_TTL, SHARED_TTL, alive_key, node_key, shared_key
+from services.keys import (
+    HEARTBEAT_TTL,
+    SHARED_TTL,
+    WORKERS_KEY,
+    alive_key,
+    node_key,
+    shared_key,
+)
 
 log = logging.getLogger("ctx.executors")
 
@@ -98,6 +106,8 @@ class CeleryExecutor(Executor):
         #: task was first seen fetched by a worker with no node record (``_check_liveness``).
         self._broker = _redis_broker(broker_url, backend_url, self.backend)
         self._unrecorded: dict[str, float] = {}
+        self._live: int | None = None  # live worker processes (capacity), None: not counted
+        self._counted_at = -math.inf
         self.parallelism = parallelism
         #: Per-task limits sent with each task: ``soft_time_limit`` raises in the task (the
         #: batch fails with "SoftTimeLimitExceeded"), ``time_limit`` kills the worker child.
@@ -145,6 +155,34 @@ class CeleryExecutor(Executor):
 
     def message_sizes(self) -> list[int]:
         return list(self.sent_bytes)
+
+    def capacity(self) -> int:
+        """The live worker processes: the sum of ``-c`` over the workers whose heartbeat is
+        current (``services/keys.py``), counted at most every ``LIVENESS_CHECK`` seconds;
+        :attr:`parallelism` (``CTX_WORKERS``) until a count succeeds."""
+        now = time.monotonic()
+        if now - self._counted_at >= LIVENESS_CHECK:
+            self._counted_at = now
+            try:
+                self._live = self._count_live()
+            except Exception as exc:  # noqa: BLE001 - keep the last count through an outage
+                if not _is_connection_error(exc):
+                    raise
+                log.warning("live workers not counted: %s", exc)
+        return self.parallelism if self._live is None else self._live
+
+    def _count_live(self) -> int:
+        """Sum the processes of the registered workers that beat; forget the others."""
+        client = self.backend.client
+        workers = {n.decode(): int(c) for n, c in client.hgetall(WORKERS_KEY).items()}
+        if not workers:
+            return 0
+        names = sorted(workers)
+        beats = client.mget([alive_key(n) for n in names])
+        gone = [n for n, b in zip(names, beats, strict=True) if b is None]
+        if gone:  # a worker that beats again is registered again by its next beat
+            client.hdel(WORKERS_KEY, *gone)
+        return sum(workers[n] for n, b in zip(names, beats, strict=True) if b is not None)
 
     def _measure(self, sender: str | None = None, body: Any = None,
                  headers: dict[str, Any] | None = None, **_: Any) -> None:

@@ -12,6 +12,11 @@ One :class:`StudyRunner` thread per running study (DESIGN.md §5):
    order, tells the driver and writes value, checkpoint, solution and policy in one transaction;
 4. between evaluations honours pause and cancel (cancel also stops waiting on batches).
 
+Studies share the workers: each keeps at most its share of the executor's live capacity in
+flight (:func:`fair_share`: two batches per worker process, split among the studies
+dispatching now), so a study that submits thousands of batches does not queue every other
+study behind them.
+
 The :class:`Orchestrator` holds the runners and a supervisor thread that renews leases and picks
 up active studies nobody drives (after a crash of their process).
 """
@@ -19,12 +24,14 @@ up active studies nobody drives (after a crash of their process).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +63,15 @@ log = logging.getLogger("ctx.orchestrator")
 # restore hold ctxcore.seeding.TORCH_STATE_LOCK (one GP thread per process, DESIGN.md §6).
 
 PolicyListener = Callable[[str, Policy], None]
+
+
+def fair_share(capacity: int, studies: int) -> int:
+    """Batches in flight per study when ``studies`` studies dispatch onto ``capacity`` worker
+    processes: two per process (one running, one waiting in the queue so that no process
+    idles between batches), split evenly, at least one. The executor's queue is first come,
+    first served: without a share, a study that submits a thousand batches at once makes
+    every other study wait behind them."""
+    return max(1, math.ceil(2 * capacity / max(1, studies)))
 
 
 class StudyFailed(Exception):
@@ -184,6 +200,7 @@ class StudyRunner(threading.Thread):
         self.batch_runner = BatchRunner(orchestrator.executor,
                                         attempts=orchestrator.batch_attempts,
                                         timeout=orchestrator.batch_timeout,
+                                        window=orchestrator.fair_window,
                                         should_stop=self._should_stop)
 
     def _should_stop(self) -> bool:
@@ -325,8 +342,9 @@ class StudyRunner(threading.Thread):
                     if b not in st.results:
                         yield Job((i, b), Batch.repeat(objective, req.z, req.theta, seeds))
 
-        report = self.batch_runner.run(jobs(), _BatchSink(self, states, complete),
-                                       on_failed=failed, group=by_request)
+        with self.orch.sharing():
+            report = self.batch_runner.run(jobs(), _BatchSink(self, states, complete),
+                                           on_failed=failed, group=by_request)
         if report.interrupted or state["lost"]:
             return False, state["best"]
         return True, state["best"]
@@ -432,6 +450,26 @@ class Orchestrator:
         self._supervisor: threading.Thread | None = None
         self._policy_listeners: list[PolicyListener] = []
         self._batch_listeners: list[Callable[[float], None]] = []
+        self._sharing = 0  # runners dispatching batches now (they share the workers)
+
+    # -- sharing the workers ---------------------------------------------------------------
+    @contextmanager
+    def sharing(self) -> Iterator[None]:
+        """A runner dispatches batches inside this block: it counts in :meth:`fair_window`."""
+        with self._lock:
+            self._sharing += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._sharing -= 1
+
+    def fair_window(self) -> int:
+        """The batches a dispatching study may have in flight: its share of the executor's
+        capacity (:func:`fair_share`), read again at every turn of its batch runner."""
+        with self._lock:
+            studies = self._sharing
+        return fair_share(self.executor.capacity(), studies)
 
     # -- listeners -------------------------------------------------------------------------
     def on_policy(self, fn: PolicyListener) -> None:

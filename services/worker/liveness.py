@@ -9,18 +9,19 @@ from typing import Any
 
 from celery.signals import task_received, worker_ready, worker_shutdown
 
-from services.keys import HEARTBEAT, HEARTBEAT_TTL, NODE_TTL, alive_key, node_key
+from services.keys import HEARTBEAT, HEARTBEAT_TTL, NODE_TTL, WORKERS_KEY, alive_key, node_key
 from services.worker.celery_app import app
 
 log = logging.getLogger("ctx.worker")
 _stop = threading.Event()
 
 
-def _beat(node: str) -> None:
+def _beat(node: str, processes: int) -> None:
     client = app.backend.client
     while True:
         try:
-            client.set(alive_key(node), "1", ex=HEARTBEAT_TTL)
+            client.pipeline().set(alive_key(node), processes, ex=HEARTBEAT_TTL) \
+                .hset(WORKERS_KEY, node, processes).execute()
         except Exception as exc:  # noqa: BLE001 - the backend may be away for a while
             log.warning("heartbeat not written: %s", exc)
         if _stop.wait(HEARTBEAT):
@@ -30,7 +31,9 @@ def _beat(node: str) -> None:
 @worker_ready.connect
 def _start_heartbeat(sender: Any = None, **_: Any) -> None:
     node = sender.hostname  # the consumer's node name, e.g. ctx-123@host
-    threading.Thread(target=_beat, args=(node,), name="ctx-heartbeat", daemon=True).start()
+    processes = int(getattr(sender.controller, "concurrency", None) or 1)  # its -c
+    threading.Thread(target=_beat, args=(node, processes), name="ctx-heartbeat",
+                     daemon=True).start()
 
 
 @worker_shutdown.connect
