@@ -215,18 +215,12 @@ def test_fair_share_splits_two_batches_per_worker_process_among_the_studies() ->
 
 
 def _latency_spec(name: str, simulations: int) -> dict:
-    return {
-        "name": name,
-        "objective": {"name": "synthetic.latency", "simulations": simulations, "batch_size": 1,
-                      "params": {"latency": 0.1}},
-        "contexts": [{"name": "t1", "low": 0.0, "high": 2.0},
-                     {"name": "t2", "low": 0.0, "high": 2.0}],
-        "variables": [{"name": "z1", "low": -1.0, "high": 2.0},
-                      {"name": "z2", "low": -1.0, "high": 2.0}],
-        "outer": {"iterations": 1, "initial": 1},
-        "inner": {"iterations": 1, "initial": 1},
-        "seed": 4,
-    }
+    """A sequential study of 2 evaluations of ``simulations`` one-run batches of 0.1 s."""
+    d = {k: v for k, v in _parallel_spec(4, name).items() if k != "parallel"}
+    d["objective"] = {"name": "synthetic.latency", "simulations": simulations, "batch_size": 1,
+                      "params": {"latency": 0.1}}
+    return {**d, "outer": {"iterations": 1, "initial": 1},
+            "inner": {"iterations": 1, "initial": 1}}
 
 
 @pytest.mark.timeout(300)
