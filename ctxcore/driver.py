@@ -709,11 +709,12 @@ class StudyDriver:
             if returns == "best_observed":
                 return self.surrogate.best_observed(j)
             if returns == "best_evaluated_mean":
-                continuity = self.spec.inner.continuity
+                inner = self.spec.inner
+                near = self._policy_z(theta) if inner.tolerance > 0 and \
+                    inner.tie_break == "nearest_policy" else None
                 return self.surrogate.best_evaluated_mean(
-                    j, list(self.constraints.values()), self.spec.inner.delta,
-                    near=self._policy_z(theta) if continuity > 0 else None,
-                    tolerance=continuity)
+                    j, list(self.constraints.values()), inner.delta, tolerance=inner.tolerance,
+                    tie_break=inner.tie_break, near=near)
         return self.surrogate.mean_argmax(theta, seed=derive(self.spec.seed, "z-star", j))
 
     def _policy_z(self, theta: np.ndarray) -> np.ndarray | None:

@@ -214,11 +214,14 @@ class InnerSpec(_Model):
     #: evaluated points (best posterior mean first) on fresh seeds before z* is chosen; counted
     #: in the budget and stored as evaluations of kind ``confirm``
     confirm: Annotated[int, Field(ge=0, le=20)] = 0
-    #: with ``best_evaluated_mean``, keep the policy continuous: of the feasible candidates
-    #: within ``continuity`` of the best posterior mean (on the surrogate's scale: with a
-    #: ``log`` target a relative tolerance, 0.05 is about 5 %), z* is the one nearest (in the
-    #: unit cube) to the current policy's z at this context; 0 (the default) turns it off
-    continuity: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)] = 0.0
+    #: with ``best_evaluated_mean``: the feasible candidates within ``tolerance`` of the best
+    #: posterior mean count as tied (on the surrogate's scale: with a ``log`` target a
+    #: relative tolerance, 0.05 is about 5 %); 0 (the default) keeps the best alone
+    tolerance: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)] = 0.0
+    #: which tied candidate is z*: ``nearest_policy`` the one nearest (in the unit cube) to the
+    #: current policy's z at this context (keeps z* from jumping between near-equal branches);
+    #: ``most_feasible`` the one most probably feasible (needs constraints)
+    tie_break: Literal["nearest_policy", "most_feasible"] = "nearest_policy"
 
 
 class SurrogateSpec(_Model):
@@ -329,9 +332,12 @@ class StudySpec(_Model):
                              "cannot weigh feasibility) and inner.returns "
                              "'best_evaluated_mean' (z* feasible with probability >= 1 - "
                              "inner.delta)")
-        if self.inner.continuity > 0 and self.inner.returns != "best_evaluated_mean":
-            raise ValueError("inner.continuity chooses among evaluated candidates: it needs "
+        if self.inner.tolerance > 0 and self.inner.returns != "best_evaluated_mean":
+            raise ValueError("inner.tolerance ties evaluated candidates: it needs "
                              "inner.returns 'best_evaluated_mean'")
+        if self.inner.tie_break == "most_feasible" and not self.objective.constraints:
+            raise ValueError("inner.tie_break 'most_feasible' needs objective.constraints "
+                             "(without them every candidate is feasible)")
         if self.objective.constraints and self.surrogate.replacement != "fifo":
             raise ValueError("objective.constraints need surrogate.replacement 'fifo' (every "
                              "outcome's GP keeps the same points)")

@@ -581,12 +581,13 @@ def test_constrained_recommendation_is_feasible_with_probability_1_minus_delta()
     assert target.best_evaluated_mean(0, [far], delta=0.05)[0] == pytest.approx(2.0)
 
 
-def test_continuity_picks_the_near_equal_candidate_nearest_the_policy():
-    """Two near-equal optima far apart (f peaks 1.00 at z = −0.5 and 0.98 at z = 1.5): with
-    ``near`` and a tolerance, z* is the candidate nearest ``near`` among those within the
-    tolerance of the best posterior mean, by brute force over the closed-form posterior mean
-    at the evaluated points; a tolerance below the gap, or no ``near``, keeps the best; an
-    infeasible candidate is never chosen however near."""
+def test_tied_candidates_nearest_the_policy_or_most_feasible():
+    """Two near-equal optima far apart (f peaks 1.00 at z = −0.5 and 0.98 at z = 1.5): with a
+    tolerance, the candidates within it of the best posterior mean are tied, by brute force
+    over the closed-form posterior mean at the evaluated points. ``nearest_policy``: the tied
+    one nearest ``near``; a tolerance below the gap, or no ``near``, keeps the best.
+    ``most_feasible``: the tied one of highest P(feasible), by brute force over the constraint
+    GP's probabilities; an infeasible candidate is never chosen however near."""
     from ctxcore.models.surrogate import ConstraintModel
 
     zs = np.linspace(-1, 2, 13)
@@ -600,44 +601,74 @@ def test_continuity_picks_the_near_equal_candidate_nearest_the_policy():
     g.fit(0)
     mu, _ = closed_form_posterior(s, yvar, np.array(s.X))
 
-    def brute(near: float, tol: float) -> float:
-        pool = [i for i in range(len(zs)) if mu[i] >= mu.max() - tol]
-        return zs[min(pool, key=lambda i: (abs(zs[i] - near), -mu[i]))]
+    def tied(tol: float, ok=None) -> list[int]:
+        ok = np.ones(len(zs), bool) if ok is None else ok
+        top = mu[ok].max()
+        return [i for i in range(len(zs)) if ok[i] and mu[i] >= top - tol]
+
+    def nearest(near: float, tol: float) -> float:
+        return zs[min(tied(tol), key=lambda i: (abs(zs[i] - near), -mu[i]))]
 
     assert s.best_evaluated_mean(0)[0] == pytest.approx(-0.5)
     for near, tol in [(1.4, 0.1), (1.4, 0.005), (0.4, 0.1), (1.9, 0.5), (-1.0, 0.1)]:
-        got = s.best_evaluated_mean(0, near=np.array([near]), tolerance=tol)[0]
-        assert got == pytest.approx(brute(near, tol)), (near, tol)
-    assert s.best_evaluated_mean(0, near=np.array([1.4]), tolerance=0.1)[0] == pytest.approx(1.5)
-    assert s.best_evaluated_mean(0, near=np.array([1.4]), tolerance=0.005)[0] == \
+        got = s.best_evaluated_mean(0, tolerance=tol, near=np.array([near]))[0]
+        assert got == pytest.approx(nearest(near, tol)), (near, tol)
+    assert s.best_evaluated_mean(0, tolerance=0.1, near=np.array([1.4]))[0] == pytest.approx(1.5)
+    assert s.best_evaluated_mean(0, tolerance=0.005, near=np.array([1.4]))[0] == \
         pytest.approx(-0.5)
-    assert s.best_evaluated_mean(0, near=None, tolerance=0.1)[0] == pytest.approx(-0.5)
+    assert s.best_evaluated_mean(0, tolerance=0.1, near=None)[0] == pytest.approx(-0.5)
     # g = z <= 1: the peak at 1.5 is infeasible, so the feasible best stays
     c = ConstraintModel(g, "<=", 1.0)
-    assert s.best_evaluated_mean(0, [c], near=np.array([1.4]), tolerance=0.1)[0] == \
+    assert s.best_evaluated_mean(0, [c], tolerance=0.1, near=np.array([1.4]))[0] == \
         pytest.approx(-0.5)
+    # g = z <= -0.4: of the tied feasible points the most probably feasible is the one
+    # farthest below −0.4, whatever its mean
+    c = ConstraintModel(g, "<=", -0.4)
+    X = torch.tensor(np.array(s.X))
+    logp = c.log_probability(X)
+    ok = logp >= np.log1p(-0.05)
+    for tol in (0.0001, 0.3, 0.8):
+        want = zs[min(tied(tol, ok), key=lambda i: (-logp[i], -mu[i]))]
+        got = s.best_evaluated_mean(0, [c], tolerance=tol, tie_break="most_feasible")[0]
+        assert got == pytest.approx(want), tol
+    assert s.best_evaluated_mean(0, [c], tolerance=0.3)[0] == pytest.approx(-0.5)  # no near
+    assert s.best_evaluated_mean(0, [c], tolerance=0.3, tie_break="most_feasible")[0] == \
+        pytest.approx(-0.75)  # μ 0.75, within 0.3 of the best (1.0), and farther from −0.4
 
 
-def test_continuity_option_needs_best_evaluated_mean_and_zero_changes_nothing():
-    with pytest.raises(ValueError, match="inner.continuity .* needs inner.returns "
+def test_tolerance_needs_best_evaluated_mean_and_zero_changes_nothing():
+    with pytest.raises(ValueError, match="inner.tolerance .* needs inner.returns "
                                          "'best_evaluated_mean'"):
-        spec(inner={"continuity": 0.1})
+        spec(inner={"tolerance": 0.1})
+    with pytest.raises(ValueError, match="'most_feasible' needs objective.constraints"):
+        spec(inner={"returns": "best_evaluated_mean", "tolerance": 0.1,
+                    "tie_break": "most_feasible"})
     base = spec(inner={"returns": "best_evaluated_mean"})
-    off = spec(inner={"returns": "best_evaluated_mean", "continuity": 0.0})
-    on = spec(inner={"returns": "best_evaluated_mean", "continuity": 10.0})
+    off = spec(inner={"returns": "best_evaluated_mean", "tolerance": 0.0})
+    on = spec(inner={"returns": "best_evaluated_mean", "tolerance": 10.0})
     f = get("synthetic.quadratic1d")
     a, b, c = run_study(base, objective=f), run_study(off, objective=f), \
         run_study(on, objective=f)
     assert [e.value for e in a.evaluations] == [e.value for e in b.evaluations]
     assert a.solutions == b.solutions
-    # a tolerance above every gap: each z* after the first policy is the evaluated point of
-    # its context nearest the policy's z there (the first solution has no policy to follow)
+    # a tolerance above every gap: each z* after the first policy is an evaluated point of its
+    # context (the one nearest the policy's z there; the first has no policy to follow)
     for sol in c.solutions:
         assert sol.z[0] in [e.request.z[0] for e in c.evaluations if e.outer == sol.outer]
     assert c.solutions[0] == a.solutions[0]
     # replayed from its values alone (every fit and recommendation again), the same solutions
     obs = [Observation(e.request, e.value, e.variance) for e in c.evaluations]
     assert StudyDriver.restore(on, obs).solutions == c.solutions
+
+
+def test_most_feasible_tie_break_runs_a_constrained_study():
+    from reliability_objectives import constrained
+
+    sp = constrained_spec(tolerance=0.5, tie_break="most_feasible")
+    res = run_study(sp, objective=constrained)
+    for sol in res.solutions:  # an evaluated point of its context, feasible (g = z <= 0.3)
+        assert sol.z[0] in [e.request.z[0] for e in res.evaluations if e.outer == sol.outer]
+        assert sol.z[0] <= 0.3 + 1e-9
 
 
 def test_quantile_aggregate_matches_normal_theory_and_bounds_the_tail():

@@ -312,8 +312,9 @@ class Surrogate(HyperparameterBacked):
         return self.variables.from_unit(self.X[best][: self.dz])
 
     def best_evaluated_mean(self, outer: int, constraints: Sequence[ConstraintModel] = (),
-                            delta: float = 0.05, near: np.ndarray | None = None,
-                            tolerance: float = 0.0) -> np.ndarray:
+                            delta: float = 0.05, tolerance: float = 0.0,
+                            tie_break: str = "nearest_policy",
+                            near: np.ndarray | None = None) -> np.ndarray:
         """The evaluated z of outer iteration ``outer`` with the best posterior mean there,
         among those feasible with probability ``>= 1 - delta`` when there are constraints.
 
@@ -322,36 +323,42 @@ class Surrogate(HyperparameterBacked):
         evaluated points (Ax's default recommendation) is neither. When no evaluated point of
         the context is feasible with that probability, the most probably feasible one.
 
-        With ``near`` (a z in actual units, e.g. the current policy's at this context) and
-        ``tolerance > 0``: of the feasible candidates whose posterior mean is within
-        ``tolerance`` of the best one's, the one nearest to ``near`` in the unit cube (ties:
-        the better mean); when none is feasible, still the most probably feasible one. Where
-        several near-equal optima lie far apart, this keeps ``z*`` from jumping between them
-        from one context to the next.
+        With ``tolerance > 0`` the feasible candidates whose posterior mean is within
+        ``tolerance`` of the best one's are tied, and ``tie_break`` picks among them:
+        ``nearest_policy`` the one nearest to ``near`` in the unit cube (a z in actual units,
+        e.g. the current policy's at this context; without it the best), which keeps ``z*``
+        from jumping between near-equal optima far apart from one context to the next;
+        ``most_feasible`` the one most probably feasible. Ties of the tie-break: the better
+        mean. When none is feasible, still the most probably feasible one.
         """
         ranked = self._ranked(outer, constraints, delta)
         if not ranked:
             raise NotFittedError(f"no observation left for outer iteration {outer}")
-        if near is None or tolerance <= 0:
+        if tolerance <= 0 or (tie_break == "nearest_policy" and near is None):
             return ranked[0][0]
-        _, best_mean, best_ok = ranked[0]
-        target = self.variables.to_unit(np.asarray(near, float))
-        pool = [(float(np.sum((self.variables.to_unit(z) - target) ** 2)), i)
-                for i, (z, m, ok) in enumerate(ranked)
+        _, best_mean, best_ok, _ = ranked[0]
+        tied = [i for i, (_, m, ok, _) in enumerate(ranked)
                 if i == 0 or (best_ok and ok and m >= best_mean - tolerance)]
-        return ranked[min(pool)[1]][0]
+        if tie_break == "most_feasible":
+            return ranked[min(tied, key=lambda i: (-ranked[i][3], i))][0]
+        if tie_break != "nearest_policy":
+            raise ValueError(f"unknown tie_break {tie_break!r}")
+        target = self.variables.to_unit(np.asarray(near, float))
+        return ranked[min(tied, key=lambda i: (
+            float(np.sum((self.variables.to_unit(ranked[i][0]) - target) ** 2)), i))][0]
 
     def rank_evaluated(self, outer: int, constraints: Sequence[ConstraintModel] = (),
                        delta: float = 0.05) -> list[np.ndarray]:
         """The distinct evaluated z of outer iteration ``outer``, best first: by posterior
         mean, and with constraints the points feasible with probability ``>= 1 - delta`` first
         (by mean), then the others by their probability of being feasible."""
-        return [z for z, _, _ in self._ranked(outer, constraints, delta)]
+        return [z for z, _, _, _ in self._ranked(outer, constraints, delta)]
 
     def _ranked(self, outer: int, constraints: Sequence[ConstraintModel],
-                delta: float) -> list[tuple[np.ndarray, float, bool]]:
-        """:meth:`rank_evaluated` with each point's posterior mean and whether it counts as
-        feasible (always, without constraints)."""
+                delta: float) -> list[tuple[np.ndarray, float, bool, float]]:
+        """:meth:`rank_evaluated` with each point's posterior mean, whether it counts as
+        feasible (always, without constraints) and its log probability of being feasible
+        (0 without constraints)."""
         idxs = [i for i, o in enumerate(self.outer) if o == outer]
         if not idxs:
             return []
@@ -363,15 +370,17 @@ class Surrogate(HyperparameterBacked):
             ok = logp >= np.log1p(-delta)
             key = [(0, -m) if f else (1, -lp) for m, lp, f in zip(mean, logp, ok, strict=True)]
         else:
+            logp = np.zeros(len(idxs))
             ok = np.ones(len(idxs), dtype=bool)
             key = [(0, -m) for m in mean]
-        out: list[tuple[np.ndarray, float, bool]] = []
+        out: list[tuple[np.ndarray, float, bool, float]] = []
         seen: list[np.ndarray] = []  # unit rows; a re-evaluated z is one candidate
         for i in sorted(range(len(idxs)), key=lambda i: (key[i], i)):
             u = self.X[idxs[i]][: self.dz]
             if not any(np.allclose(u, v, rtol=0.0, atol=1e-9) for v in seen):
                 seen.append(u)
-                out.append((self.variables.from_unit(u), float(mean[i]), bool(ok[i])))
+                out.append((self.variables.from_unit(u), float(mean[i]), bool(ok[i]),
+                            float(logp[i])))
         return out
 
     def argmax_spread(self, theta: np.ndarray, outer: int, seed: int, samples: int = 64,
