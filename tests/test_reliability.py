@@ -19,6 +19,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -266,7 +267,7 @@ def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
     batches = {"a": Batch.repeat(objective, (0.3,), (1.0,), [1, 2]),
                "b": Batch.repeat(objective, (-0.2,), (0.5,), [1, 2])}
     taker_log = tmp_path / "taker.log"
-    taker = start_process([str(ROOT / ".venv/bin/python"), "-c", TAKER, broker], ENV, taker_log)
+    taker = start_process([sys.executable, "-c", TAKER, broker], ENV, taker_log)
     process_group.append(taker)
     times: dict[str, float] = {}
 

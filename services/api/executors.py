@@ -172,17 +172,17 @@ class CeleryExecutor(Executor):
         return self.parallelism if self._live is None else self._live
 
     def _count_live(self) -> int:
-        """Sum the processes of the registered workers that beat; forget the others."""
+        """Sum the process counts the registered workers' current heartbeats carry; forget
+        the workers whose heartbeat expired."""
         client = self.backend.client
-        workers = {n.decode(): int(c) for n, c in client.hgetall(WORKERS_KEY).items()}
-        if not workers:
+        names = sorted(n.decode() for n in client.hkeys(WORKERS_KEY))
+        if not names:
             return 0
-        names = sorted(workers)
         beats = client.mget([alive_key(n) for n in names])
         gone = [n for n, b in zip(names, beats, strict=True) if b is None]
         if gone:  # a worker that beats again is registered again by its next beat
             client.hdel(WORKERS_KEY, *gone)
-        return sum(workers[n] for n, b in zip(names, beats, strict=True) if b is not None)
+        return sum(int(b) for b in beats if b is not None)
 
     def _measure(self, sender: str | None = None, body: Any = None,
                  headers: dict[str, Any] | None = None, **_: Any) -> None:
