@@ -35,7 +35,9 @@ RUNS = RESULTS / "scaling.jsonl"
 #: name -> parallel settings
 SETTINGS = {"seq": {"contexts": 1, "inner_batch": 1},
             "p4q2": {"contexts": 4, "inner_batch": 2},
-            "p8q2": {"contexts": 8, "inner_batch": 2}}
+            "p8q2": {"contexts": 8, "inner_batch": 2},
+            "p4q2async": {"contexts": 4, "inner_batch": 2, "mode": "asynchronous"},
+            "p8q2async": {"contexts": 8, "inner_batch": 2, "mode": "asynchronous"}}
 
 
 def spec(setting: str, latency: float, seed: int = 0) -> dict[str, Any]:

@@ -29,6 +29,16 @@ while the driver chooses the next. Its requests are told in any order, the data 
 batch's order and every GP refitted once, after the last. The points asked do not depend on the
 workers or their timing; restore works with a partly told batch. With P = q = 1 none of this
 runs: the driver is the sequential one.
+
+``parallel.mode: asynchronous`` drops the batches: up to P·q requests are always in flight
+(at most q per context, at most P contexts with positions left to ask; a context that has
+asked its last position frees its slot for the next context at once), each told value is
+applied the moment it arrives (its data, the refit it is due, and, if it was its context's
+last, z*, GP_s's refit and a new policy), and a new request is asked into the freed slot
+with every request in flight pending. No worker then waits for a batch's slowest request
+or for the refit between batches, but the points depend on the order in which evaluations
+end: the same order of tells gives the same study (the tells are stored in that order), and
+restore takes the told values in their order plus the requests in flight.
 """
 
 from __future__ import annotations
@@ -219,6 +229,15 @@ class StudyDriver:
             self._thetas: dict[int, np.ndarray] = {}  # running inner loops' contexts
             self._counts: dict[int, int] = {}  # told values applied per running inner loop
             self._restored: dict[int, Solution] | None = None
+        #: ``parallel.mode: asynchronous``: requests in flight instead of batches (below)
+        self.asynchronous = spec.parallel.asynchronous
+        if self.asynchronous:
+            # a context may start before any inner loop finished, well past the P first ones
+            self._sobol_ctx = sobol(self.contexts.dim, spec.outer.iterations,
+                                    derive(seed, "sobol-context"))
+            self._next_j = 0  # the next context to start
+            self._flight: dict[tuple[int, int], Request] = {}  # asked, not told, ask order
+            self._told_at: dict[int, set[int]] = {}  # running contexts' told positions
 
     # -- progress --------------------------------------------------------------------------
     def inner_total(self, outer: int) -> int:
@@ -227,13 +246,21 @@ class StudyDriver:
 
     @property
     def done(self) -> bool:
+        if self.asynchronous:
+            return self._next_j >= self.spec.outer.iterations and not self._thetas
         if self.batched:
             return self._batch_index >= len(self._schedule)
         return self._outer >= self.spec.outer.iterations
 
     @property
     def position(self) -> tuple[int, int]:
-        """``(outer, inner)`` of the next request (batched: the first not told yet)."""
+        """``(outer, inner)`` of the next request (batched: the first not told yet;
+        asynchronous: the oldest running context and how many of its values were told)."""
+        if self.asynchronous:
+            if not self._thetas:
+                return self._next_j, 0
+            j = min(self._thetas)
+            return j, len(self._told_at[j])
         if self.batched:
             if self.done:
                 return self.spec.outer.iterations, 0
@@ -256,6 +283,8 @@ class StudyDriver:
         With ``parallel`` settings: the first request of the current batch not told yet."""
         if self.done:
             return None
+        if self.asynchronous:
+            return next(iter(self.ask_batch()), None)
         if self.batched:
             return next((r for r in self.ask_batch()
                          if (r.outer, r.inner) not in self._told), None)
@@ -272,6 +301,10 @@ class StudyDriver:
             return [] if req is None else [req]
         if self.done:
             return []
+        if self.asynchronous:  # every free slot filled: the requests in flight
+            while self._choose_async() is not None:
+                pass
+            return list(self._flight.values())
         while self._choose_next() is not None:
             pass
         return list(self._batch or [])
@@ -290,6 +323,9 @@ class StudyDriver:
             req = self.ask()
             if req is not None:
                 yield req
+            return
+        if self.asynchronous:
+            yield from self._stream_async()
             return
         index, seen = self._batch_index, 0
         while not self.done and self._batch_index == index:
@@ -323,6 +359,8 @@ class StudyDriver:
         """The requests of the current batch not told yet (``[]`` before ``ask_batch``)."""
         if not self.batched:
             return [] if self._pending is None else [self._pending]
+        if self.asynchronous:
+            return list(self._flight.values())
         return [r for r in self._batch or [] if (r.outer, r.inner) not in self._told]
 
     def _seeds(self, j: int, k: int) -> tuple[int, ...]:
@@ -515,6 +553,8 @@ class StudyDriver:
         With ``parallel`` settings any request of the current batch may be told, in any
         order; the data are applied in the batch's order and every model refitted once, when
         the last of the batch is told (``TellResult.batch_complete``)."""
+        if self.asynchronous:
+            return self._tell_async(request, value, variance, metrics)
         if self.batched:
             return self._tell_batched(request, value, variance, metrics)
         if self._pending is None or request != self._pending:
@@ -745,14 +785,26 @@ class StudyDriver:
     @_holding_torch_state
     def restore(cls, spec: StudySpec, observations: list[Observation],
                 checkpoint: dict[str, Any] | None = None,
-                study_id: str | None = None) -> StudyDriver:
+                study_id: str | None = None,
+                in_flight: list[Request] | None = None) -> StudyDriver:
         """Rebuild a driver from its told values.
 
         With ``checkpoint`` (from :meth:`checkpoint` after the last of ``observations``) no model
         is refitted; without it every fit is replayed. Either way each observation must be
         what the driver would have asked, else :class:`StudyStateError`.
+
+        ``parallel.mode: asynchronous``: the observations in the order they were told (what
+        was asked depended on it, so nothing is asked again to check them), and
+        ``in_flight`` the requests asked and not told, in the order they were asked: they
+        are in flight again, the same points, and the study goes on as the uninterrupted one
+        would with the same order of tells.
         """
         driver = cls(spec, study_id=study_id)
+        if driver.asynchronous:
+            return driver._restore_async(observations, checkpoint, in_flight or [])
+        if in_flight:
+            raise StudyStateError("requests in flight are restored only with parallel.mode "
+                                  "'asynchronous'; the other modes ask them again")
         if driver.batched:
             return driver._restore_batched(observations, checkpoint)
         if checkpoint is None:
@@ -837,6 +889,173 @@ class StudyDriver:
         for obs in observations:
             if (obs.request.outer, obs.request.inner) not in used:
                 tell_in_batch(obs)
+        return self
+
+    # -- asynchronous mode -----------------------------------------------------------------
+    def _free(self, j: int) -> list[int]:
+        """Positions of running context ``j`` neither told nor in flight."""
+        told = self._told_at[j]
+        return [k for k in range(self.inner_total(j))
+                if k not in told and (j, k) not in self._flight]
+
+    @_holding_torch_state
+    def _choose_async(self) -> Request | None:
+        """Ask one request into a free slot, ``None`` when there is none (P·q requests in
+        flight, or nothing left to ask). A new context starts while fewer than P contexts
+        have positions left to ask (the running ones believed at GP_s's mean); then the
+        oldest such context with fewer than q requests in flight gets its next position,
+        chosen with every request in flight pending."""
+        par = self.spec.parallel
+        if len(self._flight) >= par.contexts * par.inner_batch:
+            return None
+        asking = [j for j in sorted(self._thetas) if self._free(j)]
+        if len(asking) < par.contexts and self._next_j < self.spec.outer.iterations:
+            j = self._next_j
+            running = [self._thetas[i] for i in sorted(self._thetas)]
+            self._thetas[j] = self._batch_context(j, running)
+            self._told_at[j] = set()
+            self._next_j += 1
+            asking.append(j)
+        for j in asking:
+            if sum(1 for (i, _) in self._flight if i == j) < par.inner_batch:
+                k = self._free(j)[0]
+                req = self._async_request(j, k)
+                self._flight[(j, k)] = req
+                return req
+        return None
+
+    def _async_request(self, j: int, k: int) -> Request:
+        """Position ``(j, k)`` chosen with every request in flight pending (all contexts
+        share GP_o): UCB on GP_o conditioned on them at its mean, qLogNEI's ``X_pending``."""
+        theta = self._thetas[j]
+        inner = self.spec.inner
+        n0 = inner.initial if j == 0 else 0
+        pending = [(np.asarray(r.z, float), np.asarray(r.theta, float))
+                   for r in self._flight.values()]
+        seeds = self._seeds(j, k)
+        if k >= n0 + inner.iterations and self.surrogate.n > 0:
+            also = [self.variables.to_unit(r.z) for r in self._flight.values()
+                    if r.outer == j and r.kind == "confirm"]
+            z = self._confirm_candidate(j, theta, also)
+            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
+                          for r in range(self.spec.objective.simulations))
+            kind = "confirm"
+        elif k < n0 or self.surrogate.n == 0:
+            z = self.variables.from_unit(self._sobol_z[self._sobol_used % len(self._sobol_z)])
+            self._sobol_used += 1
+            kind = "sobol"
+        else:
+            seed = derive(self.spec.seed, "ucb", j, k)
+            if inner.acquisition == "qlognei":
+                z = self.surrogate.nei_argmax(theta, seed=seed,
+                                              constraints=list(self.constraints.values()),
+                                              pending=pending)
+            else:
+                model = self.surrogate.believing(pending) if pending else self.surrogate
+                z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
+            kind = inner.acquisition
+        return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds, kind)
+
+    def _stream_async(self) -> Iterator[Request | None]:
+        """The requests in flight (asked before this stream, e.g. restored), then a new one
+        whenever a slot is free, ``None`` while none is (tell one first); ends when the study
+        is complete."""
+        yield from list(self._flight.values())
+        while not self.done:
+            yield self._choose_async()
+
+    def _tell_async(self, request: Request, value: float | None, variance: float | None,
+                    metrics: dict[str, Any] | None) -> TellResult:
+        """Apply one value at once: its data, the refit it is due, and, when it was its
+        context's last, that context's z*, GP_s's refit and a new policy."""
+        key = (request.outer, request.inner)
+        if self._flight.get(key) != request:
+            awaits = ", ".join(f"({r.outer}, {r.inner})" for r in self._flight.values()) or \
+                ("nothing (it is complete)" if self.done else "no tell (call ask first)")
+            raise StudyStateError(
+                f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
+                f"has in flight {awaits}")
+        self._check_value(value, variance)
+        targets = self._targets(request, value, variance, metrics)
+        del self._flight[key]
+        j = request.outer
+        self._told_at[j].add(request.inner)
+        self.history.append(Observation(request, value, variance,
+                                        metrics if self.constraints or
+                                        self.spec.objective.target != "value" else None))
+        if value is not None:
+            known = self.spec.surrogate.noise == "known"
+            target, others = targets
+            z, theta = np.array(request.z), np.array(request.theta)
+            self.surrogate.add(z, theta, self.spec.sign * target[0], j,
+                               yvar=target[1] if known else None)
+            for (y, var), c in zip(others, self.constraints.values(), strict=True):
+                c.surrogate.add(z, theta, y, j,
+                                yvar=var if c.surrogate.noise == "known" else None)
+            if self._fitting and self._refit_due([request]):
+                self._refit(request)
+        solution = None
+        if len(self._told_at[j]) >= self.inner_total(j):
+            theta = self._thetas.pop(j)
+            del self._told_at[j]
+            solution = self._restored[j] if self._restored is not None else \
+                self._new_solution(j, theta)
+            self.solutions.append(solution)
+            self.solution_model.add(np.array(solution.theta), np.array(solution.z),
+                                    None if solution.z_var is None else np.array(solution.z_var))
+            if self._fitting:
+                self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
+                self._publish()
+        return TellResult(policy_version=self.policy_version if solution else None,
+                          checkpoint=self.checkpoint(),
+                          solutions=() if solution is None else (solution,))
+
+    def _adopt(self, req: Request) -> None:
+        """Put a stored request back in flight (its context started from its θ)."""
+        j, k = req.outer, req.inner
+        if not 0 <= j < self.spec.outer.iterations or not 0 <= k < self.inner_total(j):
+            raise StudyStateError(f"stored evaluation (outer {j}, inner {k}) is outside this "
+                                  "spec's study; the spec changed since it was stored")
+        if j not in self._thetas:
+            if j < self._next_j and any(s.outer == j for s in self.solutions):
+                raise StudyStateError(f"stored evaluation (outer {j}, inner {k}) belongs to "
+                                      "a context whose inner loop was complete")
+            self._thetas[j] = np.array(req.theta)
+            self._told_at[j] = set()
+            self._next_j = max(self._next_j, j + 1)
+        elif not np.allclose(self._thetas[j], req.theta, atol=1e-9):
+            raise StudyStateError(f"stored evaluation (outer {j}, inner {k}) has θ={req.theta}, "
+                                  f"another context than its loop's θ={tuple(self._thetas[j])}")
+        if k in self._told_at[j] or (j, k) in self._flight:
+            raise StudyStateError(f"two stored evaluations at (outer {j}, inner {k})")
+        if req.kind == "sobol":
+            self._sobol_used += 1
+        self._flight[(j, k)] = req
+
+    def _restore_async(self, observations: list[Observation],
+                       checkpoint: dict[str, Any] | None,
+                       in_flight: list[Request]) -> StudyDriver:
+        """:meth:`restore` in asynchronous mode: each observation put in flight and told, in
+        the stored order (refitting as the study did, or, with ``checkpoint``, nothing),
+        then ``in_flight`` put back."""
+        if checkpoint is not None:
+            _check_checkpoint(checkpoint, len(observations))
+            self._restored = {s.outer: s for s in _checkpoint_solutions(checkpoint)}
+            self._fitting = False
+        for obs in observations:
+            self._adopt(obs.request)
+            self._tell_async(obs.request, obs.value, obs.variance, obs.metrics)
+        for req in in_flight:
+            self._adopt(req)
+        missing = [j for j in range(self._next_j) if j not in self._thetas
+                   and not any(s.outer == j for s in self.solutions)]
+        if missing:
+            raise StudyStateError(f"contexts {missing} have no stored evaluation although later "
+                                  "ones do; restore needs every evaluation in flight")
+        if checkpoint is not None:
+            self._fitting = True
+            self._restored = None
+            self._load_checkpoint(checkpoint)
         return self
 
     def _check_matches(self, asked: Request | None, told: Request) -> None:

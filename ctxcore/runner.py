@@ -163,7 +163,7 @@ class BatchRunner:
     should_stop: Callable[[], bool] | None = None
     poll: float = 0.2
 
-    def run(self, jobs: Iterable[Job[K]], sink: ResultSink[K],
+    def run(self, jobs: Iterable[Job[K] | None], sink: ResultSink[K],
             on_failed: Callable[[K, RunFailed], None] | None = None,
             group: Callable[[K], Hashable] = lambda key: key) -> RunReport:
         """Run every job; returns when all are stored (or failed, with ``on_failed``) or the
@@ -172,9 +172,11 @@ class BatchRunner:
         ``jobs`` may be lazy (a generator whose ``next()`` chooses the next request): it is
         drawn one job per turn of the loop, between polls of the batches in flight, and
         ahead of the window, so that the draws overlap the runs and every result is stored
-        as it arrives. With more than ``DRAW_POLL_FLIGHT`` batches in flight the polls
-        between draws are at most one per ``poll`` seconds (each poll looks at every batch
-        in flight).
+        as it arrives. A lazy source may yield ``None``: it has nothing to give until a
+        result arrives (an asynchronous study with every slot in flight); the runner then
+        waits for the next batch to finish (up to ``poll`` seconds) before drawing again.
+        With more than ``DRAW_POLL_FLIGHT`` batches in flight the polls between draws are at
+        most one per ``poll`` seconds (each poll looks at every batch in flight).
 
         Raises :class:`RunFailed` when a batch used up its attempts, unless ``on_failed`` is
         given: then ``on_failed(key, error)`` is called, the queued and in-flight jobs of the
@@ -186,6 +188,7 @@ class BatchRunner:
             raise ValueError("attempts must be at least 1")
         source = iter(jobs)
         drawing = True  # until ``jobs`` is exhausted
+        waiting = False  # the source's last draw had nothing: it waits on a result
         queue: deque[Job[K]] = deque()
         flight: dict[futures.Future[BatchOutcome], _InFlight[K]] = {}
         report = RunReport()
@@ -194,10 +197,11 @@ class BatchRunner:
         try:
             while queue or flight or drawing:
                 if drawing:
-                    job = next(source, None)
-                    if job is None:
+                    job = next(source, _END)
+                    waiting = job is None
+                    if job is _END:
                         drawing = False
-                    elif group(job.key) not in dropped:
+                    elif job is not None and group(job.key) not in dropped:
                         queue.append(job)
                 window = self._window()
                 while queue and len(flight) < window:
@@ -206,12 +210,15 @@ class BatchRunner:
                     if drawing and self._stopping():
                         report.interrupted = True
                         return report
+                    if waiting:  # the source waits on something other than this run
+                        time.sleep(min(self.poll, 0.05))
                     continue
-                if drawing and len(flight) > DRAW_POLL_FLIGHT and \
+                if drawing and not waiting and len(flight) > DRAW_POLL_FLIGHT and \
                         time.monotonic() - polled < self.poll:
                     continue  # many in flight: a poll per draw would be quadratic
                 polled = time.monotonic()
-                done, _ = futures.wait(list(flight), timeout=0 if drawing else self.poll,
+                done, _ = futures.wait(list(flight),
+                                       timeout=0 if drawing and not waiting else self.poll,
                                        return_when=futures.FIRST_COMPLETED)
                 if self._stopping():
                     report.interrupted = True
@@ -294,6 +301,7 @@ class BatchRunner:
 
 
 _OK = object()
+_END = object()  # the job source is exhausted
 
 
 def _failure(fut: futures.Future[BatchOutcome]) -> object:

@@ -260,7 +260,8 @@ class SolutionModelSpec(_Model):
 
 
 class ParallelSpec(_Model):
-    """How many evaluations a study asks at once (synchronous batches; see the driver).
+    """How many evaluations a study asks at once (synchronous batches, or ``mode:
+    asynchronous``: always that many in flight; see the driver).
 
     ``contexts``: inner loops run concurrently, each new context chosen jointly with the
     running ones (their solutions fantasized at the solution model's mean: kriging believer);
@@ -273,10 +274,20 @@ class ParallelSpec(_Model):
 
     contexts: Annotated[int, Field(ge=1, le=MAX_PARALLEL_CONTEXTS)] = 1
     inner_batch: Annotated[int, Field(ge=1, le=MAX_INNER_BATCH)] = 1
+    #: ``synchronous``: the batches above, the same points whatever the timing;
+    #: ``asynchronous``: up to ``contexts × inner_batch`` requests always in flight, a new one
+    #: asked (and each value applied, with its refit) the moment any evaluation ends, so no
+    #: worker waits for a batch's slowest evaluation; the points then depend on the order in
+    #: which evaluations end (the same order gives the same study).
+    mode: Literal["synchronous", "asynchronous"] = "synchronous"
 
     @property
     def batched(self) -> bool:
         return self.contexts > 1 or self.inner_batch > 1
+
+    @property
+    def asynchronous(self) -> bool:
+        return self.mode == "asynchronous"
 
 
 class StudySpec(_Model):
@@ -348,6 +359,10 @@ class StudySpec(_Model):
         if par.inner_batch > self.inner.iterations:
             raise ValueError(f"parallel.inner_batch ({par.inner_batch}) must be <= "
                              f"inner.iterations ({self.inner.iterations})")
+        if par.asynchronous and not par.batched:
+            raise ValueError("parallel.mode 'asynchronous' needs parallel.contexts or "
+                             "parallel.inner_batch above 1 (with one request in flight a study "
+                             "is sequential)")
         if par.contexts > 1 and self.outer.sampling == "regret":
             raise ValueError("parallel.contexts > 1 does not go with outer.sampling 'regret' "
                              "(it ranks contexts by the current policy, not known for running "

@@ -106,7 +106,7 @@ class _RequestsSink(MemorySink[tuple[int, int]]):
 
 
 def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
-                      requests: Iterable[Request], batch_size: int,
+                      requests: Iterable[Request | None], batch_size: int,
                       on_done: Callable[[Evaluation], None] | None = None) -> list[Evaluation]:
     """Run every seed of one or several requests at once, in batches of ``batch_size``: all
     their batches go to the runner together (its window), and ``on_done(evaluation)`` is
@@ -135,8 +135,12 @@ def evaluate_requests(runner: BatchRunner, objective: ObjectiveLike,
 
     sink = _RequestsSink(complete)
 
-    def jobs() -> Iterator[Job[tuple[int, int]]]:
-        for i, req in enumerate(requests):
+    def jobs() -> Iterator[Job[tuple[int, int]] | None]:
+        for req in requests:
+            if req is None:  # an asynchronous driver with every slot in flight
+                yield None
+                continue
+            i = len(drawn)
             drawn.append(req)
             batches = split_batches(req.seeds, batch_size)
             sink.sizes.append(len(batches))

@@ -266,10 +266,9 @@ def test_every_parallel_sampling_rule_runs(sampling):
         assert all(0 <= t <= 2 for t in s.theta)
 
 
-def test_constrained_qlognei_batches_run_and_restore():
-    from reliability_objectives import constrained
-
-    sp = StudySpec.model_validate({
+def constrained_spec(parallel: dict) -> StudySpec:
+    """A small constrained study (``g <= 0.3``) with qLogNEI and the given ``parallel``."""
+    return StudySpec.model_validate({
         "name": "c", "objective": {"name": "tests.reliability_objectives:constrained",
                                    "simulations": 2, "batch_size": 2, "outcomes": {"g": {}},
                                    "constraints": ["g <= 0.3"]},
@@ -278,7 +277,13 @@ def test_constrained_qlognei_batches_run_and_restore():
         "outer": {"iterations": 3, "initial": 2},
         "inner": {"iterations": 4, "initial": 4, "acquisition": "qlognei",
                   "returns": "best_evaluated_mean"},
-        "parallel": {"contexts": 2, "inner_batch": 2}, "seed": 2})
+        "parallel": parallel, "seed": 2})
+
+
+def test_constrained_qlognei_batches_run_and_restore():
+    from reliability_objectives import constrained
+
+    sp = constrained_spec({"contexts": 2, "inner_batch": 2})
     from ctxcore.executors import summarize_runs
 
     d = StudyDriver(sp)
@@ -308,6 +313,9 @@ def test_constrained_qlognei_batches_run_and_restore():
     ({"parallel": {"inner_batch": 33}, "inner": {"iterations": 100}}, "parallel.inner_batch"),
     ({"parallel": {"workers": 3}}, "parallel.workers"),
     ({"outer": {"sampling": "regret"}}, "parallel.contexts > 1 does not go with"),
+    ({"parallel": {"contexts": 1, "inner_batch": 1, "mode": "asynchronous"}},
+     "parallel.mode 'asynchronous' needs parallel.contexts or parallel.inner_batch above 1"),
+    ({"parallel": {"mode": "eventually"}}, "parallel.mode"),
 ])
 def test_bad_parallel_settings_name_the_field(over, field):
     d = spec_2d().model_dump()

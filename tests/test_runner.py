@@ -485,3 +485,41 @@ def test_a_window_function_is_read_at_every_turn():
     thread.join(10)
     assert ex.flight_at_submit == [1, 2, 3, 4, 5, 6, 2] + [2] * 5
     assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(24))
+
+
+def test_a_source_yielding_none_waits_for_a_result_before_drawing_again():
+    """A lazy source may yield ``None`` (an asynchronous study with every slot in flight):
+    the runner then waits for a batch to finish and draws again, without spinning on the
+    source, and the next job it gives is submitted at once."""
+    ex = Manual()
+    sink: MemorySink[int] = MemorySink()
+    jobs = _jobs(3)
+    draws: list[int] = []  # batches stored when each None was drawn
+
+    def source():
+        yield jobs[0]
+        yield jobs[1]
+        while len(sink.outcomes) < 1:  # both in flight: nothing until one is stored
+            draws.append(len(sink.outcomes))
+            yield None
+        yield jobs[2]
+
+    done = threading.Event()
+    thread = threading.Thread(target=lambda: (BatchRunner(ex, poll=1.0).run(source(), sink),
+                                              done.set()), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while len(ex.pending) < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    time.sleep(2.5)  # the runner waits on the flight (poll 1 s), not on the source
+    assert 1 <= len(draws) <= 4 and len(ex.pending) == 2
+    t0 = time.monotonic()
+    ex.finish(1)
+    while len(ex.pending) < 3:  # job 2 drawn and submitted as soon as job 0 was stored
+        assert time.monotonic() - t0 < 0.8  # not a poll's wait
+        time.sleep(0.005)
+    ex.finish(2)
+    assert done.wait(10)
+    thread.join(10)
+    assert set(sink.outcomes) == {0, 1, 2} and draws == [0] * len(draws)

@@ -220,3 +220,19 @@ def test_a_fenced_write_needs_the_epoch(store: Store) -> None:
     with pytest.raises(ValueError, match="epoch"):
         store.open_evaluation(sid, 0, 0, 0, "sobol", [0.1], [0.2], SEEDS, BATCHES, owner="o")
 
+
+
+def test_running_requests_are_the_open_evaluations_in_the_order_opened(store: Store) -> None:
+    """What an asynchronous study had in flight: every running evaluation's request, in the
+    order opened (its seq), told and other studies' ones left out."""
+    from ctxcore.driver import Request
+
+    sid = store.create_study("s", TINY_SPEC).id
+    other = store.create_study("o", TINY_SPEC).id
+    ids = [store.open_evaluation(sid, seq, 1, k, kind, [0.1 * k], [0.2], SEEDS, BATCHES)[0]
+           for seq, k, kind in ((0, 2, "sobol"), (1, 0, "ucb"), (2, 1, "ucb"))]
+    store.open_evaluation(other, 0, 0, 0, "sobol", [0.5], [0.2], SEEDS, BATCHES)
+    assert store.finish_evaluation(sid, ids[1], _outcome(1.0))
+    assert store.running_requests(sid) == [
+        Request(1, 2, (0.2,), (0.2,), tuple(SEEDS), "sobol"),
+        Request(1, 1, (0.2,), (0.1,), tuple(SEEDS), "ucb")]

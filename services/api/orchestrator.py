@@ -126,9 +126,12 @@ def restore_driver(store: Store, study_id: str, spec: StudySpec) -> StudyDriver:
     before the first evaluation.
     The one rebuild, for the runner that resumes a study and for every reader of its surrogate."""
     obs, checkpoint = store.told_observations(study_id)
-    if not obs:
+    # an asynchronous study's requests in flight are its own (the points depended on the
+    # timing): they are put back, the same points, and their stored batches reused
+    in_flight = store.running_requests(study_id) if spec.parallel.asynchronous else []
+    if not obs and not in_flight:
         return StudyDriver(spec, study_id=study_id)
-    return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id)
+    return StudyDriver.restore(spec, obs, checkpoint, study_id=study_id, in_flight=in_flight)
 
 
 def is_transient(exc: BaseException) -> bool:
@@ -197,6 +200,7 @@ class StudyRunner(threading.Thread):
         #: The lease epoch this runner acquired; every fenced write carries it.
         self.epoch: int | None = None
         self._cancel_checked = 0.0
+        self._asynchronous = False  # set from the spec when the study is driven
         self.batch_runner = BatchRunner(orchestrator.executor,
                                         attempts=orchestrator.batch_attempts,
                                         timeout=orchestrator.batch_timeout,
@@ -204,13 +208,16 @@ class StudyRunner(threading.Thread):
                                         should_stop=self._should_stop)
 
     def _should_stop(self) -> bool:
-        """Told to stop, or (checked in the store at most once a second) cancelled."""
+        """Told to stop, or (checked in the store at most once a second) cancelled, or, for an
+        asynchronous study (which has no batch boundary to stop at), paused: its evaluations
+        in flight stay open with their stored batches and are taken up again on resume."""
         if self.stop_event.is_set():
             return True
         now = time.monotonic()
         if now - self._cancel_checked > 1.0:
             self._cancel_checked = now
-            return self.store.status_of(self.study_id) == "cancelled"
+            status = self.store.status_of(self.study_id)
+            return status == "cancelled" or (status == "paused" and self._asynchronous)
         return False
 
     def interrupt(self, reason: str) -> None:
@@ -267,6 +274,7 @@ class StudyRunner(threading.Thread):
         row = self.store.get_study(self.study_id)
         assert row is not None
         spec = StudySpec.model_validate(row.spec)
+        self._asynchronous = spec.parallel.asynchronous
         driver = self._restore(spec)
         objective = ObjectiveHandle(spec.objective.name, spec.objective.params)
         best = self._best(spec, driver)
@@ -318,8 +326,12 @@ class StudyRunner(threading.Thread):
         def failed(key: tuple[int, int], exc: RunFailed) -> None:
             complete(key[0], error=request_failure(key, exc))
 
-        def jobs() -> Iterator[Job[tuple[int, int]]]:
-            for i, req in enumerate(driver.stream()):
+        def jobs() -> Iterator[Job[tuple[int, int]] | None]:
+            for req in driver.stream():
+                if req is None:  # asynchronous, every slot in flight: wait for a result
+                    yield None
+                    continue
+                i = len(states)
                 batches = split_batches(req.seeds, spec.objective.batch_size)
                 opened = self.store.open_evaluation(
                     self.study_id, base + i, req.outer, req.inner, req.kind, list(req.z),

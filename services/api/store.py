@@ -245,6 +245,17 @@ class Store:
                for e in told]
         return obs, (cp.checkpoint if cp is not None and told else None)
 
+    def running_requests(self, study_id: str) -> list[Request]:
+        """The requests of the study's running (opened, not told) evaluations, in the order
+        they were opened: what an asynchronous study had in flight (``StudyDriver.restore``'s
+        ``in_flight``)."""
+        with self.db.session() as s:
+            rows = s.scalars(select(EvaluationRow).where(EvaluationRow.study_id == study_id,
+                                                         EvaluationRow.status == "running")
+                             .order_by(EvaluationRow.seq, EvaluationRow.id)).all()
+            return [Request(e.outer, e.inner, tuple(e.theta), tuple(e.z), tuple(e.seeds),
+                            e.kind) for e in rows]
+
     def open_evaluation(self, study_id: str, seq: int, outer: int, inner: int, kind: str,
                         z: list[float], theta: list[float], seeds: list[int],
                         batches: list[list[int]], owner: str | None = None,
