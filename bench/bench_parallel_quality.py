@@ -30,7 +30,9 @@ from bench.common import RESULTS, write_result  # noqa: E402
 
 OBJECTIVES = ["synthetic.nonsmooth_reference", "synthetic.context4"]
 CONFIGS = {"paper": {}, "p4q2": {"parallel": {"contexts": 4, "inner_batch": 2}},
-           "p2q2": {"parallel": {"contexts": 2, "inner_batch": 2}}}
+           "p2q2": {"parallel": {"contexts": 2, "inner_batch": 2}},
+           "p4q2async": {"parallel": {"contexts": 4, "inner_batch": 2,
+                                      "mode": "asynchronous"}}}
 JSONL = RESULTS / "parallel_quality.jsonl"
 
 
@@ -38,6 +40,38 @@ def load() -> list[dict[str, Any]]:
     if not JSONL.exists():
         return []
     return [json.loads(line) for line in JSONL.read_text().splitlines() if line.strip()]
+
+
+def run_asynchronous(objective: str, config: str, seed: int) -> dict[str, Any]:
+    """An asynchronous study on a virtual clock: every request in flight has a worker of its
+    own and a run time drawn from an exponential of mean 1 (seeded by the study's seed), and
+    the one that would finish first is told first. In process the runs end inside ``submit``
+    (``run_study`` would tell each before the next is asked), so the order a real pool of
+    workers gives is emulated here, deterministically."""
+    from ctxcore import StudyDriver, policy_error
+    from ctxcore.executors import aggregate
+    from ctxcore.objectives import get
+
+    spec, obj = pq.spec_for(objective, "10x8", config, seed)
+    f = get(spec.objective.name, **spec.objective.params)
+    rng = np.random.default_rng([seed, 15])
+    d = StudyDriver(spec)
+    t0 = time.perf_counter()
+    now, ends = 0.0, {}
+    while not d.done:
+        for r in d.ask_batch():
+            ends.setdefault((r.outer, r.inner), now + rng.exponential(1.0))
+        req = min(d.untold, key=lambda r: ends[(r.outer, r.inner)])
+        now = ends.pop((req.outer, req.inner))
+        d.tell(req, aggregate([f(req.z, req.theta, s) for s in req.seeds]))
+    seconds = time.perf_counter() - t0
+    err = policy_error(d.policy, obj, n_test=pq.N_TEST, seed=pq.TEST_SEED)
+    return {"objective": objective, "budget": "10x8", "config": config, "seed": seed,
+            "mean_error": err.mean_error, "max_error": err.max_error,
+            "mean_regret": err.mean_regret,
+            "mean_normalized_regret": err.mean_normalized_regret,
+            "median_normalized_regret": err.median_normalized_regret,
+            "seconds": seconds, "overrides": CONFIGS[config], "virtual_clock": now}
 
 
 def run(seeds: list[int], configs: list[str]) -> None:
@@ -48,7 +82,8 @@ def run(seeds: list[int], configs: list[str]) -> None:
     print(f"{len(todo)} studies to run ({len(done)} already in {JSONL.name})", flush=True)
     t0 = time.perf_counter()
     for i, (o, c, s) in enumerate(todo, 1):
-        rec = pq.run_task(o, "10x8", c, s)
+        asynchronous = CONFIGS[c].get("parallel", {}).get("mode") == "asynchronous"
+        rec = run_asynchronous(o, c, s) if asynchronous else pq.run_task(o, "10x8", c, s)
         with JSONL.open("a") as fh:
             fh.write(json.dumps(rec) + "\n")
         print(f"[{i}/{len(todo)}] {o} {c} seed {s}: normalized regret "

@@ -33,9 +33,10 @@ runs: the driver is the sequential one.
 ``parallel.mode: asynchronous`` drops the batches: up to P·q requests are always in flight
 (at most q per context, at most P contexts with positions left to ask; a context that has
 asked its last position frees its slot for the next context at once), each told value is
-applied the moment it arrives (its data, the refit it is due, and, if it was its context's
-last, z*, GP_s's refit and a new policy), and a new request is asked into the freed slot
-with every request in flight pending. No worker then waits for a batch's slowest request
+applied the moment it arrives (its data, conditioned on at once; GP_o's hyperparameters
+refitted as often as synchronous batches would, once per P·q values, and at a context's last
+value; then, if it was its context's last, z*, GP_s's refit and a new policy), and a new
+request is asked into the freed slot with every request in flight pending. No worker then waits for a batch's slowest request
 or for the refit between batches, but the points depend on the order in which evaluations
 end: the same order of tells gives the same study (the tells are stored in that order), and
 restore takes the told values in their order plus the requests in flight.
@@ -238,6 +239,8 @@ class StudyDriver:
             self._next_j = 0  # the next context to start
             self._flight: dict[tuple[int, int], Request] = {}  # asked, not told, ask order
             self._told_at: dict[int, set[int]] = {}  # running contexts' told positions
+            self._since_refit = 0  # values told since GP_o's hyperparameters were refitted
+            self._refitted = False  # once the first value arrived
 
     # -- progress --------------------------------------------------------------------------
     def inner_total(self, outer: int) -> int:
@@ -901,28 +904,33 @@ class StudyDriver:
     @_holding_torch_state
     def _choose_async(self) -> Request | None:
         """Ask one request into a free slot, ``None`` when there is none (P·q requests in
-        flight, or nothing left to ask). A new context starts while fewer than P contexts
-        have positions left to ask (the running ones believed at GP_s's mean); then the
-        oldest such context with fewer than q requests in flight gets its next position,
-        chosen with every request in flight pending."""
+        flight, or nothing left to ask): the next position of the oldest context with
+        positions left to ask and fewer than q requests in flight, else the first position of
+        a new context while fewer than P contexts have positions left to ask (chosen with the
+        running ones believed at GP_s's mean); each chosen with every request in flight
+        pending."""
         par = self.spec.parallel
         if len(self._flight) >= par.contexts * par.inner_batch:
             return None
         asking = [j for j in sorted(self._thetas) if self._free(j)]
-        if len(asking) < par.contexts and self._next_j < self.spec.outer.iterations:
+        room = [j for j in asking
+                if sum(1 for (i, _) in self._flight if i == j) < par.inner_batch]
+        if room:
+            j = room[0]
+        elif len(asking) < par.contexts and self._next_j < self.spec.outer.iterations:
+            # started only to be asked at once: every started context has a request stored
+            # (its θ with it), so restore never has to choose a context again
             j = self._next_j
             running = [self._thetas[i] for i in sorted(self._thetas)]
             self._thetas[j] = self._batch_context(j, running)
             self._told_at[j] = set()
             self._next_j += 1
-            asking.append(j)
-        for j in asking:
-            if sum(1 for (i, _) in self._flight if i == j) < par.inner_batch:
-                k = self._free(j)[0]
-                req = self._async_request(j, k)
-                self._flight[(j, k)] = req
-                return req
-        return None
+        else:
+            return None
+        k = self._free(j)[0]
+        req = self._async_request(j, k)
+        self._flight[(j, k)] = req
+        return req
 
     def _async_request(self, j: int, k: int) -> Request:
         """Position ``(j, k)`` chosen with every request in flight pending (all contexts
@@ -992,10 +1000,14 @@ class StudyDriver:
             for (y, var), c in zip(others, self.constraints.values(), strict=True):
                 c.surrogate.add(z, theta, y, j,
                                 yvar=var if c.surrogate.noise == "known" else None)
-            if self._fitting and self._refit_due([request]):
+            self._since_refit += 1
+        finishes = len(self._told_at[j]) >= self.inner_total(j)
+        if self.surrogate.n > 0 and self._async_refit_due(finishes):
+            self._refitted, self._since_refit = True, 0
+            if self._fitting:
                 self._refit(request)
         solution = None
-        if len(self._told_at[j]) >= self.inner_total(j):
+        if finishes:
             theta = self._thetas.pop(j)
             del self._told_at[j]
             solution = self._restored[j] if self._restored is not None else \
@@ -1009,6 +1021,18 @@ class StudyDriver:
         return TellResult(policy_version=self.policy_version if solution else None,
                           checkpoint=self.checkpoint(),
                           solutions=() if solution is None else (solution,))
+
+    def _async_refit_due(self, finishes: bool) -> bool:
+        """Whether this tell refits GP_o's hyperparameters (and the outcomes' GPs): at the
+        first value, at a context's last (its z* from fresh hyperparameters), and once
+        ``P·q·surrogate.refit_every`` values were told since the last refit: as often as the
+        synchronous batches refit. In between, each value is conditioned on with the
+        hyperparameters the GP has (exact, and cheap next to a fit, which would otherwise be
+        the serial part between any two requests). A function of the order of tells alone,
+        so restore refits where the study did."""
+        par = self.spec.parallel
+        cadence = par.contexts * par.inner_batch * self.spec.surrogate.refit_every
+        return not self._refitted or finishes or self._since_refit >= cadence
 
     def _adopt(self, req: Request) -> None:
         """Put a stored request back in flight (its context started from its θ)."""

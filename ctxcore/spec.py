@@ -276,9 +276,10 @@ class ParallelSpec(_Model):
     inner_batch: Annotated[int, Field(ge=1, le=MAX_INNER_BATCH)] = 1
     #: ``synchronous``: the batches above, the same points whatever the timing;
     #: ``asynchronous``: up to ``contexts × inner_batch`` requests always in flight, a new one
-    #: asked (and each value applied, with its refit) the moment any evaluation ends, so no
-    #: worker waits for a batch's slowest evaluation; the points then depend on the order in
-    #: which evaluations end (the same order gives the same study).
+    #: asked (and each value applied; the hyperparameters refitted once per
+    #: ``contexts × inner_batch`` values, as batches would) the moment any evaluation ends, so
+    #: no worker waits for a batch's slowest evaluation; the points then depend on the order
+    #: in which evaluations end (the same order gives the same study).
     mode: Literal["synchronous", "asynchronous"] = "synchronous"
 
     @property

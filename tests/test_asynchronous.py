@@ -81,13 +81,23 @@ def test_each_value_is_applied_at_once_and_the_freed_slot_asked_with_it():
     assert (again[3].outer, again[3].inner) == (1, 2)  # context 0 has q = 2 in flight
     with pytest.raises(StudyStateError, match="in flight"):
         d.tell(first[2], 1.0)
-    told = 1
+    # conditioned on at once, hyperparameters refitted once per P·q = 4 values
+    fitted = d.surrogate.params
+    for i in range(4):
+        req = next(r for r in d.ask_batch() if r.outer == 0)
+        d.tell(req, value_of(req))
+        assert d.surrogate.n == 2 + i
+        assert (d.surrogate.params is fitted) == (i < 3)
+    told = 5
     while not d.solutions:  # context 1's values first: it finishes, context 0 still runs
         req = next(r for r in d.ask_batch() if r.outer == 1)
         d.tell(req, value_of(req))
         told += 1
-    assert d.solutions[0].outer == 1 and d.policy_version == 1 and told == 4
-    assert d.position == (0, 0)  # the oldest running context, none of its values told
+        if d.solutions:  # its last value refits, out of the cadence, for its z*
+            assert d.surrogate.params is not fitted
+        fitted = d.surrogate.params
+    assert d.solutions[0].outer == 1 and d.policy_version == 1 and told == 8
+    assert d.position == (0, 4)  # the oldest running context, four of its values told
 
 
 def test_the_same_order_of_tells_gives_the_same_study_another_order_another():
@@ -222,10 +232,11 @@ def _wait(rt, sid, timeout=240.0, until=None):
 @pytest.mark.timeout(600)
 def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_flight(
         db_url, tmp_path):  # noqa: F811
-    """Shut the orchestrator down mid-study (on a 2-process pool, requests in flight); a new
-    one resumes it from SQL: the evaluations open at the cut are taken up again (the same
-    rows and points, their stored batches kept), every position is told once, and the stored
-    order of tells replays (every fit refitted) to the policy the service published."""
+    """Pause the study mid-flight (on a 2-process pool) and resume it, then shut the
+    orchestrator down mid-study; a new one resumes it from SQL. Each time the evaluations
+    open at the cut are taken up again (the same rows and points, their stored batches
+    kept), every position is told once, and the stored order of tells replays (every fit
+    refitted) to the policy the service published."""
     from services.api.db import Database
     from services.api.main import start_runtime
     from services.api.orchestrator import restore_driver
@@ -237,7 +248,17 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
                        scan_orphans=False)
     try:
         sid = rt.service.create(sp).id
+        _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= 2)
+        assert rt.service.pause(sid).status == "paused"
+        deadline = time.monotonic() + 60
+        while rt.orchestrator.runner(sid) is not None:  # it stops at once, mid-flight
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        paused = rt.orchestrator.store.running_requests(sid)
+        assert paused and rt.service.get(sid).status == "paused"
+        assert rt.service.resume(sid).status in ("queued", "running")
         _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= 5)
+        assert rt.service.get(sid).status == "running"
     finally:
         rt.close()
     db = Database(db_url)
@@ -266,6 +287,8 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
         [(j, k) for j in range(4) for k in range(sp.inner_total(j))]
     by_id = {r.id: (r.outer, r.inner, r.z) for r in rows}
     assert all(by_id.get(i) == v for i, v in cut.items())  # taken up, not replaced
+    requests = {(r.outer, r.inner): r.z for r in rows}
+    assert all(requests[(q.outer, q.inner)] == list(q.z) for q in paused)
     replayed = StudyDriver.restore(sp, obs)  # no checkpoint: every fit again, in tell order
     strip = lambda art: {k: v for k, v in art.items() if k != "study_id"}  # noqa: E731
     assert replayed.done and strip(replayed.policy.artifact) == strip(served.artifact)

@@ -217,6 +217,8 @@ class StudyRunner(threading.Thread):
         if now - self._cancel_checked > 1.0:
             self._cancel_checked = now
             status = self.store.status_of(self.study_id)
+            if status == "queued" and self._asynchronous:  # paused and resumed meanwhile
+                self.store.transition(self.study_id, ("queued",), "running")
             return status == "cancelled" or (status == "paused" and self._asynchronous)
         return False
 
