@@ -40,12 +40,14 @@ SETTINGS = {"seq": {"contexts": 1, "inner_batch": 1},
             "p8q2async": {"contexts": 8, "inner_batch": 2, "mode": "asynchronous"}}
 
 
-def spec(setting: str, latency: float, seed: int = 0) -> dict[str, Any]:
-    """The issue's study: 36 evaluations of 4 runs (one run per Celery batch)."""
+def spec(setting: str, latency: float, seed: int = 0, spread: float = 0.0) -> dict[str, Any]:
+    """The issue's study: 36 evaluations of 4 runs (one run per Celery batch); with
+    ``spread`` the runs' waits are lognormal of mean ``latency`` (a simulator's varying run
+    times)."""
     return {
         "name": f"scaling-{setting}",
         "objective": {"name": "synthetic.latency", "simulations": 4, "batch_size": 1,
-                      "params": {"latency": latency}},
+                      "params": {"latency": latency, "spread": spread}},
         "contexts": [{"name": "t1", "low": 0, "high": 2}, {"name": "t2", "low": 0, "high": 2}],
         "variables": [{"name": "z1", "low": -1, "high": 2}, {"name": "z2", "low": -1, "high": 2}],
         "outer": {"iterations": 8, "initial": 4},
@@ -61,7 +63,7 @@ def done_runs(path: Path = RUNS) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
+def run_one(setting: str, workers: int, latency: float, spread: float = 0.0) -> dict[str, Any]:
     import redis
 
     from ctxcore.spec import StudySpec
@@ -83,7 +85,7 @@ def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
                             workers=workers, resume_on_start=False)
         rt = start_runtime(settings, scan_orphans=False)
         try:
-            sp = StudySpec.model_validate(spec(setting, latency))
+            sp = StudySpec.model_validate(spec(setting, latency, spread=spread))
             t0 = time.monotonic()
             sid = rt.service.create(sp).id
             last = -1
@@ -104,7 +106,8 @@ def run_one(setting: str, workers: int, latency: float) -> dict[str, Any]:
         stop(worker)
     n = len(evs)
     return {"setting": setting, "parallel": SETTINGS[setting], "workers": workers,
-            "latency": latency, "evaluations": n, "runs": n * 4, "wall_s": round(wall, 2),
+            "latency": latency, "spread": spread, "evaluations": n, "runs": n * 4,
+            "wall_s": round(wall, 2),
             "evaluations_per_min": round(60 * n / wall, 2),
             "worker_hosts": len(workers_seen), "values": [e.value for e in evs]}
 
@@ -113,7 +116,7 @@ def report(path: Path = RUNS) -> dict[str, Any]:
     rows = done_runs(path)
     table: dict[str, Any] = {}
     for r in rows:
-        key = f"{r['setting']}@{r['latency']:g}s"
+        key = f"{r['setting']}@{r['latency']:g}s" + (f"~{r['spread']:g}" if r.get("spread") else "")
         table.setdefault(key, {})[str(r["workers"])] = {
             k: r[k] for k in ("wall_s", "evaluations_per_min", "evaluations", "runs")}
     for by_n in table.values():
@@ -123,7 +126,7 @@ def report(path: Path = RUNS) -> dict[str, Any]:
                 fig["speedup_vs_1"] = round(t1 / fig["wall_s"], 2)
                 fig["efficiency"] = round(t1 / (int(n) * fig["wall_s"]), 3)
     for key, by_n in table.items():
-        lat = key.split("@")[1]
+        lat = key.split("@")[1]  # latency and spread
         seq = table.get(f"seq@{lat}", {})
         for n, fig in by_n.items():
             if n in seq:
@@ -140,6 +143,8 @@ def main() -> None:
     run.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     run.add_argument("--setting", nargs="+", default=["seq", "p4q2"], choices=list(SETTINGS))
     run.add_argument("--latency", type=float, default=0.3)
+    run.add_argument("--spread", type=float, default=0.0,
+                     help="log-sd of the runs' lognormal waits (mean --latency); 0: constant")
     rep = sub.add_parser("report")
     for p in (run, rep):
         p.add_argument("--runs", type=Path, default=RUNS,
@@ -154,11 +159,12 @@ def main() -> None:
         for setting in args.setting:
             for n in args.workers:
                 if any(r["setting"] == setting and r["workers"] == n and
-                       r["latency"] == args.latency for r in done_runs(path)):
+                       r["latency"] == args.latency and r.get("spread", 0.0) == args.spread
+                       for r in done_runs(path)):
                     print(f"{setting} N={n} latency {args.latency:g}: done already, skipped")
                     continue
                 print(f"{setting} N={n} latency {args.latency:g} s: starting", flush=True)
-                res = run_one(setting, n, args.latency)
+                res = run_one(setting, n, args.latency, args.spread)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with path.open("a") as fh:
                     fh.write(json.dumps(res) + "\n")

@@ -36,10 +36,11 @@ asked its last position frees its slot for the next context at once), each told 
 applied the moment it arrives (its data, conditioned on at once; GP_o's hyperparameters
 refitted as often as synchronous batches would, once per P·q values, and at a context's last
 value; then, if it was its context's last, z*, GP_s's refit and a new policy), and a new
-request is asked into the freed slot with every request in flight pending. No worker then waits for a batch's slowest request
-or for the refit between batches, but the points depend on the order in which evaluations
-end: the same order of tells gives the same study (the tells are stored in that order), and
-restore takes the told values in their order plus the requests in flight.
+request is asked into the freed slot with every request in flight pending. No worker then
+waits for a batch's slowest request or for the refit between batches, but the points depend
+on the order in which evaluations end: the same order of tells gives the same study (the
+tells are stored in that order), and restore takes the told values in their order plus the
+requests in flight.
 """
 
 from __future__ import annotations

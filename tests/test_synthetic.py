@@ -379,3 +379,21 @@ def test_latency_bad_params(params, field):
     from ctxcore.objectives.synthetic import make_latency
     with pytest.raises(SpecError, match=field):
         make_latency(**params)
+
+
+def test_latency_spread_draws_lognormal_waits_of_the_given_mean_per_seed():
+    """``spread``: each run's wait is a lognormal draw from its seed, of mean ``latency`` and
+    log-sd ``spread`` (checked on 20,000 seeds against those closed forms); the value of a
+    run does not depend on it; ``spread`` 0 waits ``latency`` exactly."""
+    obj = objectives.get("synthetic.latency", latency=0.3, spread=0.8).objective()
+    waits = np.array([obj.wait(s) for s in range(20_000)])
+    assert waits.mean() == pytest.approx(0.3, rel=0.03)  # se of the mean: 0.3·0.95/141 ≈ 0.7 %
+    assert np.log(waits).std() == pytest.approx(0.8, rel=0.02)
+    assert np.log(waits).mean() == pytest.approx(np.log(0.3) - 0.8 ** 2 / 2, abs=0.02)
+    assert obj.wait(7) == obj.wait(7) and obj.wait(7) != obj.wait(8)
+    flat = objectives.get("synthetic.latency", latency=0.0, spread=0.8).objective()
+    plain = objectives.get("synthetic.latency", latency=0.0).objective()
+    assert flat([0.2, 0.4], [1.0, 1.0], 3) == plain([0.2, 0.4], [1.0, 1.0], 3)
+    assert objectives.get("synthetic.latency", latency=0.3).objective().wait(5) == 0.3
+    with pytest.raises(SpecError, match="spread"):
+        objectives.get("synthetic.latency", spread=-1.0)

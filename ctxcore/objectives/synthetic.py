@@ -31,6 +31,7 @@ maximum over a box sits at a vertex, and the KKT candidates hold every local max
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -381,12 +382,22 @@ class Latency(SyntheticObjective):
     variables = Box.from_bounds([(-1.0, 2.0), (-1.0, 2.0)], names=["z1", "z2"])
     contexts = Box.from_bounds([(0.0, 2.0), (0.0, 2.0)], names=["t1", "t2"])
 
-    def __init__(self, noise_sd: float = 0.1, latency: float = 0.3) -> None:
+    def __init__(self, noise_sd: float = 0.1, latency: float = 0.3, spread: float = 0.0) -> None:
         super().__init__(noise_sd)
         try:
-            self.latency = float(LatencyParams(noise_sd=noise_sd, latency=latency).latency)
+            params = LatencyParams(noise_sd=noise_sd, latency=latency, spread=spread)
         except ValidationError as exc:
             raise SpecError(validation_message(exc, "objective.params")) from None
+        self.latency, self.spread = float(params.latency), float(params.spread)
+
+    def wait(self, seed: int) -> float:
+        """The seconds run ``seed`` waits: ``latency``, or with ``spread`` > 0 a lognormal
+        draw of mean ``latency`` and log-sd ``spread`` from the run's seed (a stream of its
+        own: the value does not depend on it), as a simulator's run times vary."""
+        if self.spread == 0:
+            return self.latency
+        n = np.random.default_rng([seed, 0x1A7E]).standard_normal()
+        return self.latency * math.exp(self.spread * n - self.spread ** 2 / 2)
 
     @staticmethod
     def _target(t: np.ndarray) -> np.ndarray:
@@ -403,17 +414,20 @@ class Latency(SyntheticObjective):
                  seed: int) -> dict[str, float]:
         """One noisy run after a wait of ``latency`` seconds (see :class:`SyntheticObjective`)."""
         if self.latency > 0:
-            time.sleep(self.latency)
+            time.sleep(self.wait(seed))
         return super().__call__(z, theta, seed)
 
     def __repr__(self) -> str:
-        return f"Latency(noise_sd={self.noise_sd:g}, latency={self.latency:g})"
+        return (f"Latency(noise_sd={self.noise_sd:g}, latency={self.latency:g}, "
+                f"spread={self.spread:g})")
 
 
 class LatencyParams(NoiseParams):
-    """:class:`NoiseParams` plus the wait of every run, in seconds (at most a minute)."""
+    """:class:`NoiseParams` plus the mean wait of every run, in seconds (at most a minute),
+    and the log-sd of the waits (0: every run waits ``latency``)."""
 
     latency: Annotated[float, Field(ge=0.0, le=60.0, allow_inf_nan=False)] = 0.3
+    spread: Annotated[float, Field(ge=0.0, le=2.0, allow_inf_nan=False)] = 0.0
 
 
 _DESC = "Synthetic minimization benchmark with a known optimum: "
@@ -468,6 +482,7 @@ def make_quadratic1d(noise_sd: float = 0.1) -> Quadratic1D:
 
 @register("synthetic.latency", params_model=LatencyParams,
           description=_DESC + "2-D quadratic, 2 ctx; each run waits `latency` s (scaling tests)")
-def make_latency(noise_sd: float = 0.1, latency: float = 0.3) -> Latency:
-    """Build :class:`Latency`: noise sd ``noise_sd``, a wait of ``latency`` seconds a run."""
-    return Latency(noise_sd, latency)
+def make_latency(noise_sd: float = 0.1, latency: float = 0.3, spread: float = 0.0) -> Latency:
+    """Build :class:`Latency`: noise sd ``noise_sd``, a wait of ``latency`` seconds a run on
+    average, lognormal with log-sd ``spread``."""
+    return Latency(noise_sd, latency, spread)
