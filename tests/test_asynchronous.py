@@ -1,5 +1,6 @@
 """``parallel.mode: asynchronous`` (issue 15): up to P·q requests always in flight, each value
-applied (and refitted) the moment it is told, a new request asked into the freed slot. The
+applied the moment it is told (the hyperparameters refitted once per P·q values and at a
+context's last), a new request asked into the freed slot. The
 points depend on the order of tells, so determinism is stated for a given order, and restore
 puts the requests in flight back, the same points."""
 
