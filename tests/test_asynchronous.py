@@ -215,8 +215,8 @@ def _service_spec(seed: int) -> dict:
     from test_two_studies import _parallel_spec
 
     d = _parallel_spec(seed, "async")
-    d["objective"]["params"] = {"latency": 0.1}
-    d["inner"] = {"iterations": 3, "initial": 2}
+    d["objective"]["params"] = {"latency": 0.3}
+    d["inner"] = {"iterations": 4, "initial": 2}
     d["parallel"] = ASYNC
     return d
 
@@ -256,9 +256,12 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
             assert time.monotonic() < deadline
             time.sleep(0.05)
         paused = rt.orchestrator.store.running_requests(sid)
+        at_pause = rt.service.get(sid).progress.evaluations
         assert paused and rt.service.get(sid).status == "paused"
+        assert at_pause + 3 < sp.total_evaluations  # the cut below is mid-study
         assert rt.service.resume(sid).status in ("queued", "running")
-        _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= 5)
+        # a new runner has taken it up (and set it running) once more values are told
+        _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= at_pause + 3)
         assert rt.service.get(sid).status == "running"
     finally:
         rt.close()
@@ -270,7 +273,7 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
         told_at_cut = len(store.told_evaluations(sid))
     finally:
         db.dispose()
-    assert cut and told_at_cut >= 5
+    assert cut and told_at_cut >= at_pause + 3
     rt = start_runtime(Settings(database_url=db_url, workers=2, resume_on_start=True),
                        scan_orphans=False)
     try:
