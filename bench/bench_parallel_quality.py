@@ -48,7 +48,7 @@ def run_asynchronous(objective: str, config: str, seed: int) -> dict[str, Any]:
     the one that would finish first is told first. In process the runs end inside ``submit``
     (``run_study`` would tell each before the next is asked), so the order a real pool of
     workers gives is emulated here, deterministically."""
-    from ctxcore import StudyDriver, policy_error
+    from ctxcore import StudyDriver
     from ctxcore.executors import aggregate
     from ctxcore.objectives import get
 
@@ -64,14 +64,8 @@ def run_asynchronous(objective: str, config: str, seed: int) -> dict[str, Any]:
         req = min(d.untold, key=lambda r: ends[(r.outer, r.inner)])
         now = ends.pop((req.outer, req.inner))
         d.tell(req, aggregate([f(req.z, req.theta, s) for s in req.seeds]))
-    seconds = time.perf_counter() - t0
-    err = policy_error(d.policy, obj, n_test=pq.N_TEST, seed=pq.TEST_SEED)
-    return {"objective": objective, "budget": "10x8", "config": config, "seed": seed,
-            "mean_error": err.mean_error, "max_error": err.max_error,
-            "mean_regret": err.mean_regret,
-            "mean_normalized_regret": err.mean_normalized_regret,
-            "median_normalized_regret": err.median_normalized_regret,
-            "seconds": seconds, "overrides": CONFIGS[config], "virtual_clock": now}
+    return pq.record(objective, "10x8", config, seed, d.policy, obj,
+                     time.perf_counter() - t0) | {"virtual_clock": now}
 
 
 def run(seeds: list[int], configs: list[str]) -> None:

@@ -120,13 +120,21 @@ def spec_for(objective: str, budget: str, config: str, seed: int) -> Any:
 
 
 def run_task(objective: str, budget: str, config: str, seed: int) -> dict[str, Any]:
-    from ctxcore import policy_error, run_study
+    from ctxcore import run_study
 
     spec, obj = spec_for(objective, budget, config, seed)
     t0 = time.perf_counter()
     result = run_study(spec)
-    seconds = time.perf_counter() - t0
-    err = policy_error(result.policy, obj, n_test=N_TEST, seed=TEST_SEED)
+    return record(objective, budget, config, seed, result.policy, obj,
+                  time.perf_counter() - t0)
+
+
+def record(objective: str, budget: str, config: str, seed: int, policy: Any, obj: Any,
+           seconds: float) -> dict[str, Any]:
+    """One study's line of the record: its policy scored on the test contexts."""
+    from ctxcore import policy_error
+
+    err = policy_error(policy, obj, n_test=N_TEST, seed=TEST_SEED)
     return {"objective": objective, "budget": budget, "config": config, "seed": seed,
             "mean_error": err.mean_error, "max_error": err.max_error,
             "mean_regret": err.mean_regret,

@@ -409,36 +409,45 @@ class StudyDriver:
             running = [self._thetas[i] for i in sorted(self._thetas)]
             self._thetas[j] = self._batch_context(j, running)
             self._counts[j] = 0
-        inner = self.spec.inner
-        constraints = list(self.constraints.values())
-        pending: list[tuple[np.ndarray, np.ndarray]] = []
-        chosen_confirms: dict[int, list[np.ndarray]] = {}
+        pending: list[Request] = []
         sobol_i = self._sobol_used
         for j, k in pairs:
-            theta = self._thetas[j]
-            n0 = inner.initial if j == 0 else 0
-            seeds = self._seeds(j, k)
-            if k >= n0 + inner.iterations and self.surrogate.n > 0:
-                z = self._confirm_candidate(j, theta, chosen_confirms.setdefault(j, []))
-                chosen_confirms[j].append(self.variables.to_unit(z))
-                seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
-                              for r in range(self.spec.objective.simulations))
-                kind = "confirm"
-            elif k < n0 or self.surrogate.n == 0:
-                z = self.variables.from_unit(self._sobol_z[sobol_i % len(self._sobol_z)])
-                sobol_i += 1
-                kind = "sobol"
+            req = self._request_at(j, k, pending, sobol_i)
+            sobol_i += req.kind == "sobol"
+            pending.append(req)
+            yield req
+
+    def _request_at(self, j: int, k: int, pending: list[Request], sobol_i: int) -> Request:
+        """Position ``(j, k)`` of running context ``j``, chosen with the ``pending`` requests
+        (asked, not told; all contexts share GP_o) believed: a confirmation (not one of
+        ``pending``'s), the ``sobol_i``-th Sobol point, or the acquisition's argmax (UCB on
+        GP_o conditioned on them at its mean, GP-BUCB; qLogNEI with ``X_pending``)."""
+        theta = self._thetas[j]
+        inner = self.spec.inner
+        n0 = inner.initial if j == 0 else 0
+        seeds = self._seeds(j, k)
+        if k >= n0 + inner.iterations and self.surrogate.n > 0:
+            also = [self.variables.to_unit(r.z) for r in pending
+                    if r.outer == j and r.kind == "confirm"]
+            z = self._confirm_candidate(j, theta, also)
+            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
+                          for r in range(self.spec.objective.simulations))
+            kind = "confirm"
+        elif k < n0 or self.surrogate.n == 0:
+            z = self.variables.from_unit(self._sobol_z[sobol_i % len(self._sobol_z)])
+            kind = "sobol"
+        else:
+            points = [(np.asarray(r.z, float), np.asarray(r.theta, float)) for r in pending]
+            seed = derive(self.spec.seed, "ucb", j, k)
+            if inner.acquisition == "qlognei":
+                z = self.surrogate.nei_argmax(theta, seed=seed,
+                                              constraints=list(self.constraints.values()),
+                                              pending=points)
             else:
-                seed = derive(self.spec.seed, "ucb", j, k)
-                if inner.acquisition == "qlognei":
-                    z = self.surrogate.nei_argmax(theta, seed=seed, constraints=constraints,
-                                                  pending=pending)
-                else:
-                    model = self.surrogate.believing(pending) if pending else self.surrogate
-                    z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
-                kind = inner.acquisition
-            pending.append((np.asarray(z, float), theta))
-            yield Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds, kind)
+                model = self.surrogate.believing(points) if points else self.surrogate
+                z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
+            kind = inner.acquisition
+        return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds, kind)
 
     def _batch_context(self, j: int, running: list[np.ndarray]) -> np.ndarray:
         """Context ``j`` chosen with the ``running`` contexts' solutions pending (kriging
@@ -598,6 +607,32 @@ class StudyDriver:
         others = [outcome(metrics, name, obj.outcomes[name], n) for name in self.constraints]
         return target, others
 
+    def _observe(self, request: Request, value: float | None, variance: float | None,
+                 metrics: dict[str, Any] | None) -> None:
+        """Append a told value to the history (with the runs' summary when outcomes are
+        modelled)."""
+        self.history.append(Observation(request, value, variance,
+                                        metrics if self.constraints or
+                                        self.spec.objective.target != "value" else None))
+
+    def _add_values(self, request: Request, targets: Any) -> None:
+        """Add a told request's modelled outcomes (``_targets``) to GP_o and the outcomes'
+        GPs (no fitting)."""
+        target, others = targets
+        z, theta = np.array(request.z), np.array(request.theta)
+        known = self.spec.surrogate.noise == "known"
+        self.surrogate.add(z, theta, self.spec.sign * target[0], request.outer,
+                           yvar=target[1] if known else None)
+        for (y, var), c in zip(others, self.constraints.values(), strict=True):
+            c.surrogate.add(z, theta, y, request.outer,
+                            yvar=var if c.surrogate.noise == "known" else None)
+
+    def _add_solution(self, sol: Solution) -> None:
+        """Record a finished inner loop's solution and add it to GP_s's data (no fitting)."""
+        self.solutions.append(sol)
+        self.solution_model.add(np.array(sol.theta), np.array(sol.z),
+                                None if sol.z_var is None else np.array(sol.z_var))
+
     def _tell_batched(self, request: Request, value: float | None, variance: float | None,
                       metrics: dict[str, Any] | None) -> TellResult:
         key = (request.outer, request.inner)
@@ -614,9 +649,7 @@ class StudyDriver:
         self._check_value(value, variance)
         targets = self._targets(request, value, variance, metrics)
         self._told[key] = (value, variance, metrics, targets)
-        self.history.append(Observation(request, value, variance,
-                                        metrics if self.constraints or
-                                        self.spec.objective.target != "value" else None))
+        self._observe(request, value, variance, metrics)
         if len(self._told) < len(self._schedule[self._batch_index]):  # some not even chosen
             return TellResult(checkpoint=self.checkpoint(), batch_complete=False)
         return self._complete_batch()
@@ -625,7 +658,6 @@ class StudyDriver:
         """Apply a fully told batch in its order, refit GP_o (and the outcomes' GPs) once,
         finish the inner loops it completes and refit GP_s once."""
         assert self._batch is not None
-        known = self.spec.surrogate.noise == "known"
         told: list[Request] = []  # the requests with a value, in the batch's order
         for req in self._batch:
             value, _, _, targets = self._told[(req.outer, req.inner)]
@@ -635,13 +667,7 @@ class StudyDriver:
             if value is None:
                 continue
             told.append(req)
-            target, others = targets
-            z, theta = np.array(req.z), np.array(req.theta)
-            self.surrogate.add(z, theta, self.spec.sign * target[0], req.outer,
-                               yvar=target[1] if known else None)
-            for (y, var), c in zip(others, self.constraints.values(), strict=True):
-                c.surrogate.add(z, theta, y, req.outer,
-                                yvar=var if c.surrogate.noise == "known" else None)
+            self._add_values(req, targets)
         if told and self._fitting and self._refit_due(told):
             self._refit(told[-1])
         finished = [j for j in sorted(self._thetas) if self._counts[j] >= self.inner_total(j)]
@@ -654,9 +680,7 @@ class StudyDriver:
                 sol = self._new_solution(j, theta)
             new.append(sol)
         for sol in new:
-            self.solutions.append(sol)
-            self.solution_model.add(np.array(sol.theta), np.array(sol.z),
-                                    None if sol.z_var is None else np.array(sol.z_var))
+            self._add_solution(sol)
             del self._thetas[sol.outer], self._counts[sol.outer]
         if new and self._fitting:
             self.solution_model.fit(derive(self.spec.seed, "fit-solution", new[-1].outer))
@@ -694,25 +718,13 @@ class StudyDriver:
     def _record(self, request: Request, value: float | None, variance: float | None = None,
                 metrics: dict[str, Any] | None = None) -> None:
         """Apply a told value to the data (no fitting)."""
-        if value is not None:  # read every outcome first: a missing metric changes nothing
-            obj = self.spec.objective
-            n = len(request.seeds)
-            target = (value, variance) if obj.target == "value" else \
-                outcome(metrics, obj.target, obj.outcomes[obj.target], n)
-            others = [outcome(metrics, name, obj.outcomes[name], n) for name in self.constraints]
-        self.history.append(Observation(request, value, variance,
-                                        metrics if self.constraints or
-                                        self.spec.objective.target != "value" else None))
+        # every outcome read first: a missing metric changes nothing
+        targets = self._targets(request, value, variance, metrics)
+        self._observe(request, value, variance, metrics)
         if request.kind == "sobol":
             self._sobol_used += 1
-        if value is not None:
-            known = self.spec.surrogate.noise == "known"
-            z, theta = np.array(request.z), np.array(request.theta)
-            self.surrogate.add(z, theta, self.spec.sign * target[0], request.outer,
-                               yvar=target[1] if known else None)
-            for (y, var), c in zip(others, self.constraints.values(), strict=True):
-                c.surrogate.add(z, theta, y, request.outer,
-                                yvar=var if c.surrogate.noise == "known" else None)
+        if targets is not None:
+            self._add_values(request, targets)
         self._inner += 1
         self._pending = None
 
@@ -721,9 +733,7 @@ class StudyDriver:
         theta = self._theta
         assert theta is not None
         sol = self._new_solution(j, theta) if restored is None else restored
-        self.solutions.append(sol)
-        self.solution_model.add(theta, np.array(sol.z),
-                                None if sol.z_var is None else np.array(sol.z_var))
+        self._add_solution(sol)
         if self._fitting:
             self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
             self._publish()
@@ -928,42 +938,11 @@ class StudyDriver:
             self._next_j += 1
         else:
             return None
-        k = self._free(j)[0]
-        req = self._async_request(j, k)
-        self._flight[(j, k)] = req
+        req = self._request_at(j, self._free(j)[0], list(self._flight.values()),
+                               self._sobol_used)
+        self._sobol_used += req.kind == "sobol"
+        self._flight[(req.outer, req.inner)] = req
         return req
-
-    def _async_request(self, j: int, k: int) -> Request:
-        """Position ``(j, k)`` chosen with every request in flight pending (all contexts
-        share GP_o): UCB on GP_o conditioned on them at its mean, qLogNEI's ``X_pending``."""
-        theta = self._thetas[j]
-        inner = self.spec.inner
-        n0 = inner.initial if j == 0 else 0
-        pending = [(np.asarray(r.z, float), np.asarray(r.theta, float))
-                   for r in self._flight.values()]
-        seeds = self._seeds(j, k)
-        if k >= n0 + inner.iterations and self.surrogate.n > 0:
-            also = [self.variables.to_unit(r.z) for r in self._flight.values()
-                    if r.outer == j and r.kind == "confirm"]
-            z = self._confirm_candidate(j, theta, also)
-            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
-                          for r in range(self.spec.objective.simulations))
-            kind = "confirm"
-        elif k < n0 or self.surrogate.n == 0:
-            z = self.variables.from_unit(self._sobol_z[self._sobol_used % len(self._sobol_z)])
-            self._sobol_used += 1
-            kind = "sobol"
-        else:
-            seed = derive(self.spec.seed, "ucb", j, k)
-            if inner.acquisition == "qlognei":
-                z = self.surrogate.nei_argmax(theta, seed=seed,
-                                              constraints=list(self.constraints.values()),
-                                              pending=pending)
-            else:
-                model = self.surrogate.believing(pending) if pending else self.surrogate
-                z = model.ucb_argmax(theta, self._beta(k - n0), seed=seed)
-            kind = inner.acquisition
-        return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds, kind)
 
     def _stream_async(self) -> Iterator[Request | None]:
         """The requests in flight (asked before this stream, e.g. restored), then a new one
@@ -989,18 +968,9 @@ class StudyDriver:
         del self._flight[key]
         j = request.outer
         self._told_at[j].add(request.inner)
-        self.history.append(Observation(request, value, variance,
-                                        metrics if self.constraints or
-                                        self.spec.objective.target != "value" else None))
-        if value is not None:
-            known = self.spec.surrogate.noise == "known"
-            target, others = targets
-            z, theta = np.array(request.z), np.array(request.theta)
-            self.surrogate.add(z, theta, self.spec.sign * target[0], j,
-                               yvar=target[1] if known else None)
-            for (y, var), c in zip(others, self.constraints.values(), strict=True):
-                c.surrogate.add(z, theta, y, j,
-                                yvar=var if c.surrogate.noise == "known" else None)
+        self._observe(request, value, variance, metrics)
+        if targets is not None:
+            self._add_values(request, targets)
             self._since_refit += 1
         finishes = len(self._told_at[j]) >= self.inner_total(j)
         if self.surrogate.n > 0 and self._async_refit_due(finishes):
@@ -1013,9 +983,7 @@ class StudyDriver:
             del self._told_at[j]
             solution = self._restored[j] if self._restored is not None else \
                 self._new_solution(j, theta)
-            self.solutions.append(solution)
-            self.solution_model.add(np.array(solution.theta), np.array(solution.z),
-                                    None if solution.z_var is None else np.array(solution.z_var))
+            self._add_solution(solution)
             if self._fitting:
                 self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
                 self._publish()

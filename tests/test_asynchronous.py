@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from service_fixtures import db_url, pg_url  # noqa: F401
 from test_parallel import constrained_spec, spec_2d, value_of
+from test_two_studies import _parallel_spec, _wait_done
 
 import ctxcore
 from ctxcore import StudyDriver, StudySpec
@@ -212,22 +213,11 @@ def test_run_study_keeps_the_workers_busy_and_its_tells_replay_to_its_policy():
 
 
 def _service_spec(seed: int) -> dict:
-    from test_two_studies import _parallel_spec
-
     d = _parallel_spec(seed, "async")
     d["objective"]["params"] = {"latency": 0.3}
     d["inner"] = {"iterations": 4, "initial": 2}
     d["parallel"] = ASYNC
     return d
-
-
-def _wait(rt, sid, timeout=240.0, until=None):
-    deadline = time.monotonic() + timeout
-    while rt.service.get(sid).status in ("queued", "running"):
-        assert time.monotonic() < deadline
-        if until is not None and until():
-            return
-        time.sleep(0.05)
 
 
 @pytest.mark.timeout(600)
@@ -249,7 +239,7 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
                        scan_orphans=False)
     try:
         sid = rt.service.create(sp).id
-        _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= 2)
+        _wait_done(rt, [sid], until=lambda: rt.service.get(sid).progress.evaluations >= 2)
         assert rt.service.pause(sid).status == "paused"
         deadline = time.monotonic() + 60
         while rt.orchestrator.runner(sid) is not None:  # it stops at once, mid-flight
@@ -261,7 +251,8 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
         assert at_pause + 3 < sp.total_evaluations  # the cut below is mid-study
         assert rt.service.resume(sid).status in ("queued", "running")
         # a new runner has taken it up (and set it running) once more values are told
-        _wait(rt, sid, until=lambda: rt.service.get(sid).progress.evaluations >= at_pause + 3)
+        _wait_done(rt, [sid],
+                   until=lambda: rt.service.get(sid).progress.evaluations >= at_pause + 3)
         assert rt.service.get(sid).status == "running"
     finally:
         rt.close()
@@ -277,7 +268,7 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
     rt = start_runtime(Settings(database_url=db_url, workers=2, resume_on_start=True),
                        scan_orphans=False)
     try:
-        _wait(rt, sid)
+        _wait_done(rt, [sid])
         assert rt.service.get(sid).status == "completed"
         store = rt.orchestrator.store
         rows = store.all_evaluations(sid)
