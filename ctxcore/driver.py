@@ -985,7 +985,8 @@ class StudyDriver:
                 self._new_solution(j, theta)
             self._add_solution(solution)
             if self._fitting:
-                self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
+                if self._async_solution_refit_due():
+                    self.solution_model.fit(derive(self.spec.seed, "fit-solution", j))
                 self._publish()
         return TellResult(policy_version=self.policy_version if solution else None,
                           checkpoint=self.checkpoint(),
@@ -1002,6 +1003,20 @@ class StudyDriver:
         par = self.spec.parallel
         cadence = par.contexts * par.inner_batch * self.spec.surrogate.refit_every
         return not self._refitted or finishes or self._since_refit >= cadence
+
+    def _async_solution_refit_due(self) -> bool:
+        """Whether a finished context refits GP_s's hyperparameters: at the first solution,
+        while at least P contexts are left unfinished, and at the study's last solution (the
+        final policy). The P − 1 finishes before the last only condition GP_s on their
+        solution with the hyperparameters it has (the exact posterior), and publish the
+        policy from it: by then at most P − 1 contexts remain, nearly all of them running,
+        so few outer choices would see the refit, and a refit per finished context was the
+        larger part of this mode's extra serial work. A function of the number of solutions
+        alone, so replay refits where the study did (which contexts had started is not
+        stored)."""
+        remaining = self.spec.outer.iterations - len(self.solutions)
+        return (self.solution_model.params is None or remaining == 0
+                or remaining >= self.spec.parallel.contexts)
 
     def _adopt(self, req: Request) -> None:
         """Put a stored request back in flight (its context started from its θ)."""

@@ -289,3 +289,28 @@ def test_the_orchestrator_resumes_an_asynchronous_study_with_its_requests_in_fli
     assert replayed.done and strip(replayed.policy.artifact) == strip(served.artifact)
     assert restored.done and strip(restored.policy.artifact) == strip(served.artifact)
     print(f"cut with {len(cut)} in flight after {told_at_cut} told")
+
+
+def test_gp_s_refits_while_p_contexts_remain_and_at_the_last_solution():
+    """The solution model's hyperparameters are refitted at the first solution, while at
+    least P contexts remain unfinished, and at the last; the P − 1 finishes before the last
+    only condition GP_s on their solution (params kept, data added) and publish the policy
+    from that exact posterior."""
+    sp = spec_2d(parallel=ASYNC)  # 5 contexts, P = 2
+    d = StudyDriver(sp)
+    refits: list[bool] = []
+    while not d.done:
+        before_params, before_n = d.solution_model.params, d.solution_model.n
+        req = lowest_z(d.ask_batch())
+        d.tell(req, value_of(req))
+        if d.solution_model.n == before_n:
+            continue
+        refits.append(d.solution_model.params is not before_params)
+        sol = d.solutions[-1]
+        assert d.policy_version == len(d.solutions)
+        # the served policy is GP_s on every solution so far, with the params it holds
+        mean, _ = d.solution_model.posterior(np.array([sol.theta]))
+        np.testing.assert_allclose(d.policy.predict(list(sol.theta)).mean, mean[0],
+                                   rtol=1e-9, atol=1e-9)
+    # remaining after each solution: 4, 3, 2, 1, 0 against P = 2: only the fourth skips
+    assert refits == [True, True, True, False, True]
