@@ -15,6 +15,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite reference   # Example 2: each option
     # --shard 0/2 and --shard 1/2: two processes sharing the tasks
     python bench/bench_policy_quality.py run --suite sampling    # context-sampling rules
+    python bench/bench_policy_quality.py run --suite default_sampling  # the default vs random
     python bench/bench_policy_quality.py run --suite objectives  # the other objectives
     python bench/bench_policy_quality.py run --suite ablation    # more single changes
     python bench/bench_policy_quality.py run --suite large       # the 20 x 10 budget
@@ -68,6 +69,8 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
                                               "noise": "argmax_spread"}},
     "cgp_ucb": {"inner": {"beta_schedule": "cgp_ucb", "returns": "best_evaluated_mean"},
                 "solution_model": {"outputs": "independent"}},
+    # the paper's settings with random contexts: the default's log-det against random
+    "random": {"outer": {"sampling": "random"}},
     # the paper's settings with GP_o's hyperparameters refitted at every third inner step
     # (and each context's last); conditioned on every value in between
     "refit3": {"surrogate": {"refit_every": 3}},
@@ -85,6 +88,8 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
                             "independent_spread")],
     "sampling": [("synthetic.nonsmooth_reference", "10x8", f"independent_{rule}")
                  for rule in ("random", "ipv", "regret", "trace", "grid")],
+    # the default (paper) settings' log-det context sampling against random contexts
+    "default_sampling": [(o, "10x8", c) for o in OBJECTIVES[:3] for c in ("paper", "random")],
     "objectives": [(o, "10x8", c) for o in OBJECTIVES[1:]
                    for c in ("paper", "independent", "qlognei", "independent_spread")],
     "ablation": [(o, "10x8", c) for o in OBJECTIVES
@@ -289,6 +294,23 @@ def cmd_report() -> None:
                     f"{_fmt_p(cn['p']) if other else ''} | "
                     f"{_ratio(cn) if other else ''} | {_wins(cn) if other else ''} | {_iqr(err)} | "
                     f"{_fmt_p(ce['p']) if other else ''} |")
+    # the default settings' context sampling (log-det on the ICM model) against random
+    objs = sorted({r["objective"] for r in rows if r["config"] == "random"}, key=OBJECTIVES.index)
+    if objs:
+        lines += ["", "## Context sampling at 10x8 with the default settings: log-det against "
+                  "random", "", "| objective | seeds | nregret log-det | nregret random | p | "
+                  "ratio log-det / random | log-det better on | error log-det / random | p |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        sub = [r for r in rows if r["budget"] == "10x8"]
+        for o in objs:
+            cn = compare(sub, o, "10x8", "paper", "random", "mean_normalized_regret")
+            ce = compare(sub, o, "10x8", "paper", "random", "mean_error")
+            if not cn:
+                continue
+            lines.append(
+                f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['a'])} | "
+                f"{_iqr(cn['b'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
+                f"{np.median(ce['a']):.3g} / {np.median(ce['b']):.3g} | {_fmt_p(ce['p'])} |")
     info = machine_info()
     lines += ["", f"Machine: {info.get('cpu', info['processor'])}, {info['cores']} cores "
               f"(shared; seconds per study are indicative only), torch {info.get('torch')}, "
