@@ -229,6 +229,31 @@ def test_lost_worker_host_is_resubmitted_within_a_minute(pg_url: str, broker: st
         assert 0 < delay < 60, (started, killed_at)
 
 
+@pytest.mark.timeout(150)
+def test_a_worker_stopped_gracefully_unregisters_at_once(broker: str, process_group,  # noqa: F811
+                                                         tmp_path: Path) -> None:
+    """SIGTERM to the worker's main process (``kill PID``, ``docker stop``): a warm shutdown,
+    which ends by unregistering the node, so clients count its processes out the moment it
+    exits rather than when its heartbeat expires 15 s later (a SIGKILLed host: the test
+    above)."""
+    import redis
+
+    from services.api.executors import CeleryExecutor
+    from services.keys import WORKERS_KEY, alive_key
+
+    r = redis.Redis.from_url(broker)
+    before = set(r.hkeys(WORKERS_KEY))
+    worker = start_worker(broker, tmp_path / "worker.log", concurrency=2)
+    process_group.append(worker)
+    new = wait_for(lambda: set(r.hkeys(WORKERS_KEY)) - before, 30, "the worker to register")
+    (node,) = (n.decode() for n in new)
+    assert r.get(alive_key(node)) == b"2" and CeleryExecutor(broker).capacity() >= 2
+    worker.send_signal(signal.SIGTERM)
+    assert worker.wait(60) == 0
+    assert r.hget(WORKERS_KEY, node) is None and r.get(alive_key(node)) is None
+    assert "not unregistered" not in (tmp_path / "worker.log").read_text()
+
+
 # -- 1c. a worker host lost between taking a task and recording it ------------------------
 #: A consumer of the broker's queue exactly as a worker's (kombu, acknowledged late): it takes
 #: one task message, says so, and holds it without recording its node, as a host that died in

@@ -14,6 +14,8 @@ from services.worker.celery_app import app
 
 log = logging.getLogger("ctx.worker")
 _stop = threading.Event()
+_node: list[str] = []  # this worker's node name, once it is ready
+_beating: list[threading.Thread] = []
 
 
 def _beat(node: str, processes: int) -> None:
@@ -32,13 +34,27 @@ def _beat(node: str, processes: int) -> None:
 def _start_heartbeat(sender: Any = None, **_: Any) -> None:
     node = sender.hostname  # the consumer's node name, e.g. ctx-123@host
     processes = int(getattr(sender.controller, "concurrency", None) or 1)  # its -c
-    threading.Thread(target=_beat, args=(node, processes), name="ctx-heartbeat",
-                     daemon=True).start()
+    _node[:] = [node]
+    thread = threading.Thread(target=_beat, args=(node, processes), name="ctx-heartbeat",
+                              daemon=True)
+    _beating[:] = [thread]
+    thread.start()
 
 
 @worker_shutdown.connect
 def _stop_heartbeat(**_: Any) -> None:
+    """Stop beating and unregister: sent after a warm shutdown has finished the running
+    tasks (prefork pools are signal-safe), so clients count this worker's processes out at
+    once instead of when its heartbeat expires (:data:`~services.keys.HEARTBEAT_TTL`)."""
     _stop.set()
+    for thread in _beating:  # a beat being written now would register the node again
+        thread.join(10)
+    for node in _node:
+        try:
+            app.backend.client.pipeline().delete(alive_key(node)).hdel(WORKERS_KEY, node) \
+                .execute()
+        except Exception as exc:  # noqa: BLE001 - the heartbeat then expires as for a lost host
+            log.warning("worker %s not unregistered: %s", node, exc)
 
 
 @task_received.connect
