@@ -301,10 +301,9 @@ def cmd_report() -> None:
                   "random", "", "| objective | seeds | nregret log-det | nregret random | p | "
                   "ratio log-det / random | log-det better on | error log-det / random | p |",
                   "|---|---|---|---|---|---|---|---|---|"]
-        sub = [r for r in rows if r["budget"] == "10x8"]
-        for o in objs:
-            cn = compare(sub, o, "10x8", "paper", "random", "mean_normalized_regret")
-            ce = compare(sub, o, "10x8", "paper", "random", "mean_error")
+        for o in objs:  # compare() keeps the rows of the budget
+            cn = compare(rows, o, "10x8", "paper", "random", "mean_normalized_regret")
+            ce = compare(rows, o, "10x8", "paper", "random", "mean_error")
             if not cn:
                 continue
             lines.append(

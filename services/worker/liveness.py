@@ -14,11 +14,12 @@ from services.worker.celery_app import app
 
 log = logging.getLogger("ctx.worker")
 _stop = threading.Event()
-_node: list[str] = []  # this worker's node name, once it is ready
-_beating: list[threading.Thread] = []
+_beating: list[threading.Thread] = []  # the heartbeat thread, once the worker is ready
 
 
 def _beat(node: str, processes: int) -> None:
+    """Beat every :data:`HEARTBEAT` seconds until the worker shuts down, then unregister
+    (this thread writes the last beat, so nothing registers the node again after it)."""
     client = app.backend.client
     while True:
         try:
@@ -27,14 +28,17 @@ def _beat(node: str, processes: int) -> None:
         except Exception as exc:  # noqa: BLE001 - the backend may be away for a while
             log.warning("heartbeat not written: %s", exc)
         if _stop.wait(HEARTBEAT):
-            return
+            break
+    try:
+        client.pipeline().delete(alive_key(node)).hdel(WORKERS_KEY, node).execute()
+    except Exception as exc:  # noqa: BLE001 - the heartbeat then expires as for a lost host
+        log.warning("worker %s not unregistered: %s", node, exc)
 
 
 @worker_ready.connect
 def _start_heartbeat(sender: Any = None, **_: Any) -> None:
     node = sender.hostname  # the consumer's node name, e.g. ctx-123@host
     processes = int(getattr(sender.controller, "concurrency", None) or 1)  # its -c
-    _node[:] = [node]
     thread = threading.Thread(target=_beat, args=(node, processes), name="ctx-heartbeat",
                               daemon=True)
     _beating[:] = [thread]
@@ -45,16 +49,11 @@ def _start_heartbeat(sender: Any = None, **_: Any) -> None:
 def _stop_heartbeat(**_: Any) -> None:
     """Stop beating and unregister: sent after a warm shutdown has finished the running
     tasks (prefork pools are signal-safe), so clients count this worker's processes out at
-    once instead of when its heartbeat expires (:data:`~services.keys.HEARTBEAT_TTL`)."""
+    once instead of when its heartbeat expires (:data:`~services.keys.HEARTBEAT_TTL`). The
+    heartbeat thread unregisters as it ends; waited for, since it is a daemon thread."""
     _stop.set()
-    for thread in _beating:  # a beat being written now would register the node again
+    for thread in _beating:
         thread.join(10)
-    for node in _node:
-        try:
-            app.backend.client.pipeline().delete(alive_key(node)).hdel(WORKERS_KEY, node) \
-                .execute()
-        except Exception as exc:  # noqa: BLE001 - the heartbeat then expires as for a lost host
-            log.warning("worker %s not unregistered: %s", node, exc)
 
 
 @task_received.connect
