@@ -20,6 +20,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite ablation    # more single changes
     python bench/bench_policy_quality.py run --suite large       # the 20 x 10 budget
     python bench/bench_policy_quality.py run --suite refit       # surrogate.refit_every: 3
+    python bench/bench_policy_quality.py run --suite refit_lag   # surrogate.refit_lag: 1
     python bench/bench_policy_quality.py report
 """
 
@@ -74,6 +75,12 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # the paper's settings with GP_o's hyperparameters refitted at every third inner step
     # (and each context's last); conditioned on every value in between
     "refit3": {"surrogate": {"refit_every": 3}},
+    # the paper's settings with each refit fitted on the data of one step earlier, on a
+    # background thread while the step's evaluations run (the fit off the serial part)
+    "lag1": {"surrogate": {"refit_lag": 1}},
+    # the paper's settings again, run beside lag1 by the same code (the stored "paper" rows
+    # predate a change of the kernel's rounding, so they are not lag1's paired baseline)
+    "paper_rerun": {},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -98,6 +105,10 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
     "refit": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "refit3")],
+    # refits one step behind the data (surrogate.refit_lag: 1) against the paper's
+    "refit_lag": [(o, "10x8", c) for o in ("synthetic.nonsmooth_reference",
+                                           "synthetic.discontinuous")
+                  for c in ("paper_rerun", "lag1")],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "independent", "qlognei")],

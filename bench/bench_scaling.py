@@ -37,7 +37,13 @@ SETTINGS = {"seq": {"contexts": 1, "inner_batch": 1},
             "p4q2": {"contexts": 4, "inner_batch": 2},
             "p8q2": {"contexts": 8, "inner_batch": 2},
             "p4q2async": {"contexts": 4, "inner_batch": 2, "mode": "asynchronous"},
-            "p8q2async": {"contexts": 8, "inner_batch": 2, "mode": "asynchronous"}}
+            "p8q2async": {"contexts": 8, "inner_batch": 2, "mode": "asynchronous"},
+            "seqlag": {"contexts": 1, "inner_batch": 1},
+            "p8q2lag": {"contexts": 8, "inner_batch": 2}}
+#: name -> other spec sections of a setting (``*lag``: GP_o refitted one step behind the
+#: data, on a background thread while the step's evaluations run)
+SPEC_EXTRA: dict[str, dict[str, Any]] = {"seqlag": {"surrogate": {"refit_lag": 1}},
+                                         "p8q2lag": {"surrogate": {"refit_lag": 1}}}
 
 
 def spec(setting: str, latency: float, seed: int = 0, spread: float = 0.0) -> dict[str, Any]:
@@ -54,6 +60,7 @@ def spec(setting: str, latency: float, seed: int = 0, spread: float = 0.0) -> di
         "inner": {"iterations": 4, "initial": 4},
         "parallel": SETTINGS[setting],
         "seed": seed,
+        **SPEC_EXTRA.get(setting, {}),
     }
 
 

@@ -41,12 +41,21 @@ waits for a batch's slowest request or for the refit between batches, but the po
 on the order in which evaluations end: the same order of tells gives the same study (the
 tells are stored in that order), and restore takes the told values in their order plus the
 requests in flight.
+
+``surrogate.refit_lag: 1`` takes GP_o's refits (and the outcomes' GPs') off the serial part:
+a refit due at a tell is owed, not made; once the next request (batch) is chosen it is built
+on the data as they are and trained on a background thread, under the torch lock, while that
+request's evaluations run, and adopted at its tell (batch: when the batch is complete). The
+hyperparameters then lag one step behind the data, which are still conditioned on at once.
+What is fitted depends on the told values alone, never on the timing, and a checkpoint names
+the owed refit, so restore makes it again.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from functools import wraps
@@ -55,6 +64,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from ctxcore.errors import StudyStateError
+from ctxcore.models.common import HyperparameterBacked, Params
 from ctxcore.models.solution import SolutionModel
 from ctxcore.models.surrogate import ConstraintModel, Surrogate
 from ctxcore.outcomes import bound, outcome
@@ -70,6 +80,45 @@ REGRET_CONTEXTS, REGRET_Z = 128, 128
 
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+class _LaggedFit:
+    """A refit owed at told position ``at`` (``surrogate.refit_lag: 1``): the models' trainings
+    (:meth:`HyperparameterBacked.prepare_fit`, built on the data of that step), run on a thread
+    of their own under the torch lock, or at once with ``background`` false (restore)."""
+
+    def __init__(self, at: tuple[int, int], trains: list[Callable[[], Params]],
+                 background: bool) -> None:
+        self.at = at
+        self._trains = trains
+        self._params: list[Params] | None = None
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._thread = threading.Thread(target=self._run, name="ctx-lagged-fit",
+                                            daemon=True)
+            self._thread.start()
+        else:
+            self._run()
+
+    def _run(self) -> None:
+        try:
+            with TORCH_STATE_LOCK:
+                self._params = [train() for train in self._trains]
+        except BaseException as exc:  # re-raised by params(), in the tell that adopts it
+            self._error = exc
+
+    def wait(self) -> None:
+        """Until the fit ended; call without holding the torch lock (the fit takes it)."""
+        if self._thread is not None:
+            self._thread.join()
+
+    def params(self) -> list[Params]:
+        self.wait()
+        if self._error is not None:
+            raise self._error
+        assert self._params is not None
+        return self._params
 
 
 def _holding_torch_state(fn: F) -> F:
@@ -213,6 +262,12 @@ class StudyDriver:
         self._sobol_z = sobol(self.variables.dim, n_z, derive(seed, "sobol-variables"))
         self._sobol_used = 0
         self._fitting = True  # False while restoring from a checkpoint
+        #: ``surrogate.refit_lag: 1``: the told position of a refit owed and not launched yet,
+        #: and the launched one not adopted yet; ``_background`` false runs it at once (restore)
+        self._lagged = spec.surrogate.refit_lag == 1
+        self._fit_owed: tuple[int, int] | None = None
+        self._fit_running: _LaggedFit | None = None
+        self._background = True
         if spec.objective.seeds == "common":
             self._common_seeds = tuple(derive(seed, "sim", r)
                                        for r in range(spec.objective.simulations))
@@ -294,6 +349,7 @@ class StudyDriver:
                          if (r.outer, r.inner) not in self._told), None)
         if self._pending is None:
             self._pending = self._make_request()
+            self._launch_owed_fit()
         return self._pending
 
     def ask_batch(self) -> list[Request]:
@@ -356,6 +412,8 @@ class StudyDriver:
             self._chooser = None
             return None
         self._batch.append(req)
+        if len(self._batch) == len(self._schedule[self._batch_index]):
+            self._launch_owed_fit()  # the whole batch is chosen: fit while it runs
         return req
 
     @property
@@ -552,7 +610,6 @@ class StudyDriver:
         return self.contexts.from_unit(grid[int(np.argmax(dist))])
 
     # -- tell ------------------------------------------------------------------------------
-    @_holding_torch_state
     def tell(self, request: Request, value: float | None, variance: float | None = None,
              metrics: dict[str, Any] | None = None) -> TellResult:
         """Record the value of the pending request (``None``: the evaluation failed and its
@@ -565,7 +622,17 @@ class StudyDriver:
 
         With ``parallel`` settings any request of the current batch may be told, in any
         order; the data are applied in the batch's order and every model refitted once, when
-        the last of the batch is told (``TellResult.batch_complete``)."""
+        the last of the batch is told (``TellResult.batch_complete``).
+
+        With ``surrogate.refit_lag: 1`` a tell first waits for the refit running since the
+        request (batch) was chosen."""
+        if self._fit_running is not None:
+            self._fit_running.wait()  # outside the torch lock, which the fit holds
+        return self._tell(request, value, variance, metrics)
+
+    @_holding_torch_state
+    def _tell(self, request: Request, value: float | None, variance: float | None,
+              metrics: dict[str, Any] | None) -> TellResult:
         if self.asynchronous:
             return self._tell_async(request, value, variance, metrics)
         if self.batched:
@@ -575,6 +642,7 @@ class StudyDriver:
                 f"tell for request (outer {request.outer}, inner {request.inner}) but the study "
                 f"awaits {self._describe_pending()}")
         self._check_value(value, variance)
+        self._adopt_fit()
         self._record(request, value, variance, metrics)
         if value is not None and self._refit_due([request]):
             self._refit(request)
@@ -658,6 +726,7 @@ class StudyDriver:
         """Apply a fully told batch in its order, refit GP_o (and the outcomes' GPs) once,
         finish the inner loops it completes and refit GP_s once."""
         assert self._batch is not None
+        self._adopt_fit()
         told: list[Request] = []  # the requests with a value, in the batch's order
         for req in self._batch:
             value, _, _, targets = self._told[(req.outer, req.inner)]
@@ -704,11 +773,38 @@ class StudyDriver:
                    for r in told)
 
     def _refit(self, last: Request) -> None:
-        """Refit GP_o and the outcomes' GPs, warm-started, seeded by the last told position."""
-        self.surrogate.fit(derive(self.spec.seed, "fit-surrogate", last.outer, last.inner))
-        for name, c in self.constraints.items():
-            c.surrogate.fit(derive(self.spec.seed, f"fit-outcome-{name}", last.outer,
-                                   last.inner))
+        """Refit GP_o and the outcomes' GPs, warm-started, seeded by the last told position
+        (``surrogate.refit_lag: 1``: owed, once each has been fitted a first time)."""
+        models = self._refitted_models()
+        if self._lagged and all(m.params is not None for m, _ in models):
+            self._fit_owed = (last.outer, last.inner)
+            return
+        for m, key in models:
+            m.fit(derive(self.spec.seed, key, last.outer, last.inner))
+
+    def _refitted_models(self) -> list[tuple[HyperparameterBacked, str]]:
+        """GP_o and the outcomes' GPs with the key that seeds their fits, in fitting order."""
+        return [(self.surrogate, "fit-surrogate")] + [
+            (c.surrogate, f"fit-outcome-{name}") for name, c in self.constraints.items()]
+
+    def _launch_owed_fit(self) -> None:
+        """Start the owed refit on the data as they are now (the next request is chosen)."""
+        if self._fit_owed is None:
+            return
+        j, k = self._fit_owed
+        trains = [m.prepare_fit(derive(self.spec.seed, key, j, k))
+                  for m, key in self._refitted_models()]
+        self._fit_running = _LaggedFit((j, k), trains, self._background)
+        self._fit_owed = None
+
+    def _adopt_fit(self) -> None:
+        """Take the launched refit's hyperparameters (raises what its fit raised)."""
+        if self._fit_running is None:
+            return
+        params = self._fit_running.params()
+        self._fit_running = None
+        for (m, _), p in zip(self._refitted_models(), params, strict=True):
+            m.load(p)
 
     def _describe_pending(self) -> str:
         if self._pending is None:
@@ -793,6 +889,9 @@ class StudyDriver:
             "outcomes": {name: c.surrogate.params for name, c in self.constraints.items()},
             "solution_model": self.solution_model.params,
             "solutions": [asdict(s) for s in self.solutions],
+            # surrogate.refit_lag: 1: the refit owed or running, made again after a restore
+            "fit_owed": None if (owed := self._fit_owed or (
+                self._fit_running.at if self._fit_running else None)) is None else list(owed),
         }
 
     @classmethod
@@ -819,6 +918,16 @@ class StudyDriver:
         if in_flight:
             raise StudyStateError("requests in flight are restored only with parallel.mode "
                                   "'asynchronous'; the other modes ask them again")
+        driver._background = False  # this thread holds the torch lock: lagged fits at once
+        try:
+            return driver._restore_ordered(observations, checkpoint)
+        finally:
+            driver._background = True
+
+    def _restore_ordered(self, observations: list[Observation],
+                         checkpoint: dict[str, Any] | None) -> StudyDriver:
+        """:meth:`restore` for the sequential driver and the synchronous batches."""
+        driver = self
         if driver.batched:
             return driver._restore_batched(observations, checkpoint)
         if checkpoint is None:
@@ -851,6 +960,8 @@ class StudyDriver:
         for name, c in self.constraints.items():
             c.surrogate.load(checkpoint["outcomes"][name])
         self.solution_model.load(checkpoint["solution_model"])
+        owed = checkpoint.get("fit_owed")
+        self._fit_owed = None if owed is None else (int(owed[0]), int(owed[1]))
         if self.solutions:
             self._publish()
 

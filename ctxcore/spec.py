@@ -241,6 +241,13 @@ class SurrogateSpec(_Model):
     #: last fitted hyperparameters (the exact posterior, no marginal-likelihood fit). ``1``
     #: refits after every value, as the paper does. Applies to the outcomes' GPs too.
     refit_every: Annotated[int, Field(ge=1, le=MAX_REFIT_EVERY)] = 1
+    #: ``1``: each refit is fitted on the data as they were one step earlier (one request;
+    #: with ``parallel`` batches one batch) and runs on a background thread while that step's
+    #: evaluations run, so the fit leaves the study's serial part; every value is still
+    #: conditioned on at once (the exact posterior under the hyperparameters fitted last). The
+    #: first fit is made at once. ``0`` (the default, the paper's): each refit on all values
+    #: told, before the next request is chosen. Not with ``parallel.mode: asynchronous``.
+    refit_lag: Annotated[int, Field(ge=0, le=1)] = 0
 
 
 class SolutionModelSpec(_Model):
@@ -364,6 +371,10 @@ class StudySpec(_Model):
             raise ValueError("parallel.mode 'asynchronous' needs parallel.contexts or "
                              "parallel.inner_batch above 1 (with one request in flight a study "
                              "is sequential)")
+        if par.asynchronous and self.surrogate.refit_lag:
+            raise ValueError("surrogate.refit_lag 1 does not go with parallel.mode "
+                             "'asynchronous' (it refits on its own cadence as values arrive): "
+                             "use refit_lag 0 or the synchronous batches")
         if par.contexts > 1 and self.outer.sampling == "regret":
             raise ValueError("parallel.contexts > 1 does not go with outer.sampling 'regret' "
                              "(it ranks contexts by the current policy, not known for running "

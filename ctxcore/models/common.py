@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from typing import Any
@@ -204,11 +204,21 @@ class HyperparameterBacked(ABC):
 
     def fit(self, seed: int) -> Params:
         """Refit, warm-started from the previous params when there are some; returns them."""
-        model = self._build(init_seed=seed)
-        self._train(model, seed)
-        self.params = get_params(model)
-        self._model = None
+        self.load(self.prepare_fit(seed)())
+        assert self.params is not None
         return self.params
+
+    def prepare_fit(self, seed: int) -> Callable[[], Params]:
+        """:meth:`fit` in two halves: the model is built now, on the data and warm start as
+        they are; the returned call trains it and returns its params without adopting them
+        (:meth:`load` does). The call may run later, on another thread: data added in between
+        do not reach it."""
+        model = self._build(init_seed=seed)
+
+        def train() -> Params:
+            self._train(model, seed)
+            return get_params(model)
+        return train
 
     def load(self, params: Params | None) -> None:
         """Adopt stored hyperparameters without fitting (resuming a study)."""
