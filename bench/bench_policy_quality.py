@@ -321,6 +321,22 @@ def cmd_report() -> None:
                 f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['a'])} | "
                 f"{_iqr(cn['b'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
                 f"{np.median(ce['a']):.3g} / {np.median(ce['b']):.3g} | {_fmt_p(ce['p'])} |")
+    # the refit lag against the paper's settings run by the same code (paper_rerun)
+    objs = sorted({r["objective"] for r in rows if r["config"] == "lag1"}, key=OBJECTIVES.index)
+    if objs:
+        lines += ["", "## Refits one step behind the data at 10x8: `lag1` against `paper_rerun` "
+                  "(the same code)", "", "| objective | seeds | nregret paper_rerun | nregret "
+                  "lag1 | p | ratio lag1 / paper_rerun | lag1 better on | error paper_rerun / "
+                  "lag1 | p |", "|---|---|---|---|---|---|---|---|---|"]
+        for o in objs:
+            cn = compare(rows, o, "10x8", "lag1", "paper_rerun", "mean_normalized_regret")
+            ce = compare(rows, o, "10x8", "lag1", "paper_rerun", "mean_error")
+            if not cn:
+                continue
+            lines.append(
+                f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['b'])} | "
+                f"{_iqr(cn['a'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
+                f"{np.median(ce['b']):.3g} / {np.median(ce['a']):.3g} | {_fmt_p(ce['p'])} |")
     info = machine_info()
     lines += ["", f"Machine: {info.get('cpu', info['processor'])}, {info['cores']} cores "
               f"(shared; seconds per study are indicative only), torch {info.get('torch')}, "
