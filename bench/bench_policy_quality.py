@@ -229,6 +229,27 @@ def _wins(c: dict[str, Any] | None) -> str:
     return f"{c['wins']}/{c['n']}" if c else ""
 
 
+def _paired_section(rows: list[dict[str, Any]], config: str, against: str, a: str, b: str,
+                    title: str) -> list[str]:
+    """A report section: ``config`` (labelled ``a``) against ``against`` (``b``) at 10x8, paired
+    by seed, on every objective ``against`` was run on; no lines when there is none."""
+    objs = sorted({r["objective"] for r in rows if r["config"] == against},
+                  key=OBJECTIVES.index)
+    lines = ["", f"## {title}", "", f"| objective | seeds | nregret {a} | nregret {b} | p | "
+             f"ratio {a} / {b} | {a} better on | error {a} / {b} | p |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for o in objs:  # compare() keeps the rows of the budget
+        cn = compare(rows, o, "10x8", config, against, "mean_normalized_regret")
+        ce = compare(rows, o, "10x8", config, against, "mean_error")
+        if not cn or not ce:
+            continue
+        lines.append(
+            f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['a'])} | "
+            f"{_iqr(cn['b'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
+            f"{np.median(ce['a']):.3g} / {np.median(ce['b']):.3g} | {_fmt_p(ce['p'])} |")
+    return lines if objs else []
+
+
 def cmd_report() -> None:
     rows = load()
     lines = [
@@ -306,37 +327,13 @@ def cmd_report() -> None:
                     f"{_ratio(cn) if other else ''} | {_wins(cn) if other else ''} | {_iqr(err)} | "
                     f"{_fmt_p(ce['p']) if other else ''} |")
     # the default settings' context sampling (log-det on the ICM model) against random
-    objs = sorted({r["objective"] for r in rows if r["config"] == "random"}, key=OBJECTIVES.index)
-    if objs:
-        lines += ["", "## Context sampling at 10x8 with the default settings: log-det against "
-                  "random", "", "| objective | seeds | nregret log-det | nregret random | p | "
-                  "ratio log-det / random | log-det better on | error log-det / random | p |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for o in objs:  # compare() keeps the rows of the budget
-            cn = compare(rows, o, "10x8", "paper", "random", "mean_normalized_regret")
-            ce = compare(rows, o, "10x8", "paper", "random", "mean_error")
-            if not cn:
-                continue
-            lines.append(
-                f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['a'])} | "
-                f"{_iqr(cn['b'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
-                f"{np.median(ce['a']):.3g} / {np.median(ce['b']):.3g} | {_fmt_p(ce['p'])} |")
+    lines += _paired_section(rows, "paper", "random", "log-det", "random",
+                             "Context sampling at 10x8 with the default settings: log-det "
+                             "against random")
     # the refit lag against the paper's settings run by the same code (paper_rerun)
-    objs = sorted({r["objective"] for r in rows if r["config"] == "lag1"}, key=OBJECTIVES.index)
-    if objs:
-        lines += ["", "## Refits one step behind the data at 10x8: `lag1` against `paper_rerun` "
-                  "(the same code)", "", "| objective | seeds | nregret paper_rerun | nregret "
-                  "lag1 | p | ratio lag1 / paper_rerun | lag1 better on | error paper_rerun / "
-                  "lag1 | p |", "|---|---|---|---|---|---|---|---|---|"]
-        for o in objs:
-            cn = compare(rows, o, "10x8", "lag1", "paper_rerun", "mean_normalized_regret")
-            ce = compare(rows, o, "10x8", "lag1", "paper_rerun", "mean_error")
-            if not cn:
-                continue
-            lines.append(
-                f"| {o.removeprefix('synthetic.')} | {cn['n']} | {_iqr(cn['b'])} | "
-                f"{_iqr(cn['a'])} | {_fmt_p(cn['p'])} | {_ratio(cn)} | {_wins(cn)} | "
-                f"{np.median(ce['b']):.3g} / {np.median(ce['a']):.3g} | {_fmt_p(ce['p'])} |")
+    lines += _paired_section(rows, "lag1", "paper_rerun", "lag1", "paper_rerun",
+                             "Refits one step behind the data at 10x8: `lag1` against "
+                             "`paper_rerun` (the same code)")
     info = machine_info()
     lines += ["", f"Machine: {info.get('cpu', info['processor'])}, {info['cores']} cores "
               f"(shared; seconds per study are indicative only), torch {info.get('torch')}, "
