@@ -882,6 +882,7 @@ class StudyDriver:
     def checkpoint(self) -> dict[str, Any]:
         """JSON-able state that, with the told values, restores the driver without refitting:
         the hyperparameters of both models and the solutions of the finished outer loops."""
+        owed = self._fit_running.at if self._fit_running is not None else self._fit_owed
         return {
             "format": CHECKPOINT_FORMAT,
             "n_told": len(self.history),
@@ -890,8 +891,7 @@ class StudyDriver:
             "solution_model": self.solution_model.params,
             "solutions": [asdict(s) for s in self.solutions],
             # surrogate.refit_lag: 1: the refit owed or running, made again after a restore
-            "fit_owed": None if (owed := self._fit_owed or (
-                self._fit_running.at if self._fit_running else None)) is None else list(owed),
+            "fit_owed": None if owed is None else list(owed),
         }
 
     @classmethod
@@ -927,32 +927,31 @@ class StudyDriver:
     def _restore_ordered(self, observations: list[Observation],
                          checkpoint: dict[str, Any] | None) -> StudyDriver:
         """:meth:`restore` for the sequential driver and the synchronous batches."""
-        driver = self
-        if driver.batched:
-            return driver._restore_batched(observations, checkpoint)
+        if self.batched:
+            return self._restore_batched(observations, checkpoint)
         if checkpoint is None:
             for obs in observations:
-                driver._check_matches(driver.ask(), obs.request)
-                driver.tell(driver.ask(), obs.value, obs.variance,  # type: ignore[arg-type]
-                            obs.metrics)
-            return driver
+                self._check_matches(self.ask(), obs.request)
+                self.tell(self.ask(), obs.value, obs.variance,  # type: ignore[arg-type]
+                          obs.metrics)
+            return self
         _check_checkpoint(checkpoint, len(observations))
         solutions = _checkpoint_solutions(checkpoint)
-        driver._fitting = False
+        self._fitting = False
         for obs in observations:
             req = obs.request
-            if (req.outer, req.inner) != driver.position:
+            if (req.outer, req.inner) != self.position:
                 raise StudyStateError(
                     f"observation (outer {req.outer}, inner {req.inner}) out of order; expected "
-                    f"{driver.position}")
-            if driver._theta is None:
-                driver._theta = np.array(req.theta)
-            driver._record(req, obs.value, obs.variance, obs.metrics)
-            if driver._inner >= driver.inner_total(driver._outer):
-                driver._finish_outer(solutions[driver._outer])
-        driver._fitting = True
-        driver._load_checkpoint(checkpoint)
-        return driver
+                    f"{self.position}")
+            if self._theta is None:
+                self._theta = np.array(req.theta)
+            self._record(req, obs.value, obs.variance, obs.metrics)
+            if self._inner >= self.inner_total(self._outer):
+                self._finish_outer(solutions[self._outer])
+        self._fitting = True
+        self._load_checkpoint(checkpoint)
+        return self
 
     def _load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Every model's hyperparameters from ``checkpoint``, then the policy (no refit)."""

@@ -33,19 +33,6 @@ def told_value(req) -> tuple[float, float]:
     return aggregate(runs), value_variance(summarize_runs(runs), len(runs))
 
 
-def drive(driver: StudyDriver) -> tuple[list[Observation], list[dict]]:
-    """Run a driver to its end one batch at a time; the told values and GP_o's params after
-    each tell."""
-    told, params = [], []
-    while batch := driver.ask_batch():
-        for req in batch:
-            value, var = told_value(req)
-            driver.tell(req, value, var)
-            told.append(Observation(req, value, var))
-            params.append(driver.surrogate.params)
-    return told, params
-
-
 def test_the_lagged_fit_is_the_default_fit_one_step_later_and_conditions_on_every_value():
     """On the first context's Sobol steps both drivers are told the same values, so after tell
     t the lagged driver must hold exactly the default's hyperparameters of tell t − 1 (the

@@ -204,9 +204,9 @@ class HyperparameterBacked(ABC):
 
     def fit(self, seed: int) -> Params:
         """Refit, warm-started from the previous params when there are some; returns them."""
-        self.load(self.prepare_fit(seed)())
-        assert self.params is not None
-        return self.params
+        params = self.prepare_fit(seed)()
+        self.load(params)
+        return params
 
     def prepare_fit(self, seed: int) -> Callable[[], Params]:
         """:meth:`fit` in two halves: the model is built now, on the data and warm start as
