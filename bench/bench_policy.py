@@ -1,8 +1,9 @@
 """Policy query time (numpy) against the adaptive #2 baseline (argmax of the surrogate mean).
 
-Figures: ``Policy.predict`` for one context, 30 training points, 2-D θ and z (median µs; goal
-≤ 50 µs, the paper's GP query took 2.4 ms); adaptive #2 per query with L-BFGS (multi-start) and
-with particle swarm on a surrogate of 100 points (the paper: PSO ≥ 400 ms); their ratios.
+Figures: ``Policy.predict`` and ``Policy.mean`` (no covariance: a controller's path) for one
+context, 30 training points, 2-D θ and z (median µs; goal ≤ 50 µs, the paper's GP query took
+2.4 ms); adaptive #2 per query with L-BFGS (multi-start) and with particle swarm on a surrogate
+of 100 points (the paper: PSO ≥ 400 ms); their ratios.
 
 Run: ``ctx bench policy`` (or ``python bench/bench_policy.py``).
 """
@@ -38,6 +39,8 @@ def main() -> None:
     batch = contexts.from_unit(rng.random((100, 2)))
     one = stats(time_calls(lambda: policy.predict(theta), n=20000, warmup=500), "us")
     hundred = stats(time_calls(lambda: policy.predict(batch), n=2000, warmup=50), "us")
+    # the controller's path (Table II's adaptive #1): the mean alone, no covariance
+    mean_one = stats(time_calls(lambda: policy.mean(theta), n=20000, warmup=500), "us")
 
     # Adaptive #2: a surrogate of 100 points on synthetic.nonsmooth.
     obj = get("synthetic.nonsmooth").objective()
@@ -61,6 +64,8 @@ def main() -> None:
     figures = {
         "policy_predict_one_context": one,
         "policy_predict_100_contexts": hundred,
+        "policy_mean_one_context": mean_one,
+        "ratio_mean_to_predict": mean_one["median_us"] / one["median_us"],
         "adaptive2_lbfgs_per_query": lb,
         "adaptive2_pso_per_query": ps,
         "ratio_lbfgs_to_policy": lb["median_ms"] / one_ms,

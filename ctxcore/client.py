@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Self
 
 import httpx
+import numpy as np
 
 from ctxcore import rest
 from ctxcore.errors import CtxError
@@ -433,6 +434,11 @@ class LocalPolicy:
     def predict(self, theta: Sequence[float] | Sequence[Sequence[float]]) -> Prediction:
         """``μ_s(θ)``, ``σ``, ``Σ`` and ``in_domain`` (see :meth:`ctxcore.Policy.predict`)."""
         return self.policy.predict(theta)  # type: ignore[arg-type]
+
+    def mean(self, theta: Sequence[float] | Sequence[Sequence[float]]) -> np.ndarray:
+        """``μ_s(θ)`` alone, clipped into the box: the control loop's call (see
+        :meth:`ctxcore.Policy.mean`, about half the cost of :meth:`predict`)."""
+        return self.policy.mean(theta)  # type: ignore[arg-type]
 
     def refresh(self) -> bool:
         """Download the policy again if the service has a newer version; ``True`` if it did."""

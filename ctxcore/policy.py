@@ -114,14 +114,53 @@ class Policy:
         f = self._features(u) * self._inv_ls
         return kernel_values(self._kind, scaled_distances(f, self._Xf))
 
+    def _k_star_independent(self, u: np.ndarray) -> np.ndarray:
+        """Each output's ``k*`` ``(Q, n, N)``, times its signal variance."""
+        f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
+        return kernel_values(self._kind, scaled_distances(f, self._Xf)) * self._s[:, None, None]
+
+    def _mean_independent(self, ks: np.ndarray) -> np.ndarray:
+        return self._loc + (self._m + np.einsum("qnj,jq->nq", ks, self._W)) * self._scale
+
     def _predict_independent(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean ``(n, Q)`` and covariance ``(n, Q, Q)`` (diagonal) of independent outputs."""
-        f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
-        ks = kernel_values(self._kind, scaled_distances(f, self._Xf)) * self._s[:, None, None]
-        mean = self._loc + (self._m + np.einsum("qnj,jq->nq", ks, self._W)) * self._scale
+        ks = self._k_star_independent(u)
+        mean = self._mean_independent(ks)
         v = np.einsum("qij,qnj->nqi", self._Linv, ks)
         var = np.maximum(self._s - np.einsum("nqi,nqi->nq", v, v), 0.0)
         return mean, np.einsum("nq,qr->nqr", var, np.eye(self._q)) * self._cov_scale
+
+    def _unit(self, theta: np.ndarray | list[float]) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The checked contexts ``(n, d_θ)``, scaled to the unit box, and whether one was given."""
+        T = np.asarray(theta, dtype=float)
+        single = T.ndim == 1
+        T = np.atleast_2d(T)
+        if T.ndim != 2 or T.shape[1] != self.contexts.dim:
+            raise SpecError(f"context must have {self.contexts.dim} values "
+                            f"({', '.join(self.contexts.names)}), got shape {T.shape}")
+        if not np.all(np.isfinite(T)):
+            raise SpecError("context values must be finite numbers")
+        return T, (T - self.contexts.low) / self.contexts.width, single
+
+    def mean(self, theta: np.ndarray | list[float], clip: bool = True) -> np.ndarray:
+        """``μ_s(θ)`` alone, what a controller applies: ``predict(θ, clip).mean`` bit for bit,
+        without the covariance (about a third of the cost of :meth:`predict` at one context).
+
+        Args:
+            theta: one context ``(d_θ,)`` or several ``(n, d_θ)``, in actual units.
+            clip: clip into the variable box.
+
+        Returns:
+            ``(d_z,)`` or ``(n, d_z)``.
+        """
+        T, u, single = self._unit(theta)
+        if self._independent:
+            mean = self._mean_independent(self._k_star_independent(u))
+        else:
+            mean = self._loc + (self._m + self._k_star(u) @ self._W) * self._scale
+        if clip:
+            mean = np.clip(mean, self.variables.low, self.variables.high)
+        return mean[0] if single else mean
 
     def predict(self, theta: np.ndarray | list[float], clip: bool = True) -> Prediction:
         """Mean, standard deviation and covariance of ``z*`` at ``θ``.
@@ -134,15 +173,7 @@ class Policy:
             A :class:`Prediction` with ``mean``/``std`` ``(d_z,)`` or ``(n, d_z)``, ``cov``
             ``(d_z, d_z)`` or ``(n, d_z, d_z)``, ``in_domain`` a bool or ``(n,)``.
         """
-        T = np.asarray(theta, dtype=float)
-        single = T.ndim == 1
-        T = np.atleast_2d(T)
-        if T.ndim != 2 or T.shape[1] != self.contexts.dim:
-            raise SpecError(f"context must have {self.contexts.dim} values "
-                            f"({', '.join(self.contexts.names)}), got shape {T.shape}")
-        if not np.all(np.isfinite(T)):
-            raise SpecError("context values must be finite numbers")
-        u = (T - self.contexts.low) / self.contexts.width
+        T, u, single = self._unit(theta)
         if self._independent:
             mean, cov = self._predict_independent(u)
         else:

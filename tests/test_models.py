@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from ctxcore import Box, Policy
+from ctxcore.errors import SpecError
 from ctxcore.models.common import DTYPE, get_params
 from ctxcore.models.solution import SolutionModel, joint_covariance
 from ctxcore.models.surrogate import Surrogate
@@ -154,6 +155,36 @@ def test_policy_numpy_equals_torch_posterior(kernel, q):
     one = policy.predict(thetas[0], clip=False)
     assert one.mean.shape == (q,) and one.cov.shape == (q, q) and one.in_domain is True
     np.testing.assert_allclose(one.mean, mean_t[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("kernel,outputs", [("matern32", "icm"), ("dkl", "icm"),
+                                            ("matern52", "independent")])
+def test_policy_mean_is_predict_mean_bit_for_bit(kernel, outputs):
+    """``Policy.mean`` (the controller's fast path) is ``predict(...).mean`` exactly, clipped or
+    not, at one context and at many, including contexts outside the box (where the clip acts)."""
+    contexts = Box.from_bounds([(-2, 2), (0, 4)], names=["a", "b"])
+    variables = Box.from_bounds([(-2, 2)] * 2, prefix="w")
+    sm = SolutionModel(contexts, variables, kernel=kernel, outputs=outputs, dkl_steps=60)
+    rng = np.random.default_rng(5)
+    for _ in range(15):
+        t = contexts.from_unit(rng.random(2))
+        sm.add(t, np.clip([2.5 * np.sin(t[0]) + 0.3 * t[1], -0.1 * t[1]], -2, 2))
+    sm.fit(seed=1)
+    policy = Policy(sm.export())
+    thetas = rng.uniform([-4, -2], [4, 6], size=(40, 2))
+    for clip in (True, False):
+        full = policy.predict(thetas, clip=clip).mean
+        np.testing.assert_array_equal(policy.mean(thetas, clip=clip), full)
+        for t in thetas:  # one context (BLAS rounds a row apart from a batch: compare like)
+            np.testing.assert_array_equal(policy.mean(t, clip=clip),
+                                          policy.predict(t, clip=clip).mean)
+    raw = policy.mean(thetas, clip=False)
+    assert np.any(np.abs(raw) > 2)  # the clip is exercised
+    assert policy.mean(thetas[0]).shape == (2,)
+    with pytest.raises(SpecError, match="2 values"):
+        policy.mean([1.0])
+    with pytest.raises(SpecError, match="finite"):
+        policy.mean([np.inf, 1.0])
 
 
 def test_policy_json_round_trip_and_domain():

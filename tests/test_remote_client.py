@@ -347,6 +347,7 @@ def test_policy_client_on_the_shared_layer(server: Server, done: str) -> None:
         local = p.local()
         assert float(local.predict([0.7]).mean[0]) == pytest.approx(one["variables"]["z"],
                                                                      abs=1e-12)
+        assert local.mean([0.7]).tolist() == local.predict([0.7]).mean.tolist()
         assert local.refresh() is False
     with pytest.raises(httpx.HTTPStatusError), cc.PolicyClient(server.base, "nope") as p:
         p.weights([0.7])  # still an httpx.HTTPStatusError, now a typed NotFound

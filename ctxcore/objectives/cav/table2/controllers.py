@@ -58,7 +58,7 @@ class _TimedPolicy:
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
-        z = self.policy.predict(np.asarray(theta, float)).mean
+        z = self.policy.mean(np.asarray(theta, float))
         self.step_ms.append((time.perf_counter() - t0) * 1e3)
         return np.asarray(z, float)
 
