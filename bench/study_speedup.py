@@ -25,14 +25,16 @@ from services.api.db import Database
 from services.api.store import Store
 
 
-def load_study_dir(directory: Path) -> tuple[Any, list[Any]]:
-    """The one study of a `ctx run` directory and its finished evaluations in request order."""
+def load_study_dir(directory: Path, with_store: bool = False) -> Any:
+    """The one study of a `ctx run` directory and its finished evaluations in request order
+    (and the store, to read more, with ``with_store``)."""
     store = Store(Database(f"sqlite:///{(directory / 'ctx.db').resolve()}"))
     studies, count = store.list_studies(10, 0)
     if count != 1:
         raise SystemExit(f"{directory}/ctx.db holds {count} studies; expected the one of ctx run")
     study = studies[0]
-    return study, [r for r in store.all_evaluations(study.id) if r.status == "done"]
+    rows = [r for r in store.all_evaluations(study.id) if r.status == "done"]
+    return (study, rows, store) if with_store else (study, rows)
 
 
 def _gaps(rows: list[Any]) -> list[float]:

@@ -16,37 +16,33 @@ from __future__ import annotations
 
 import argparse
 import json
-import sqlite3
-from datetime import datetime
+import sys
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-def _t(stamp: str) -> float:
-    return datetime.fromisoformat(stamp).timestamp()
+from bench.study_speedup import load_study_dir  # noqa: E402
 
 
 def breakdown(directory: Path) -> dict[str, Any]:
-    con = sqlite3.connect(f"file:{(directory / 'ctx.db').resolve()}?mode=ro", uri=True)
-    try:
-        start, end = (_t(x) for x in con.execute(
-            "SELECT started_at, finished_at FROM studies").fetchone())
-        evals = con.execute("SELECT id, seq, started_at, finished_at FROM evaluations "
-                            "WHERE finished_at IS NOT NULL ORDER BY seq").fetchall()
-        last = {e: _t(t) for e, t in con.execute(
-            "SELECT evaluation_id, max(finished_at) FROM batches GROUP BY evaluation_id")}
-        worker_s, batches = con.execute("SELECT sum(seconds), count(*) FROM batches").fetchone()
-    finally:
-        con.close()
-    rows, previous = [], start
-    for eid, seq, opened, closed in evals:
-        opened, closed = _t(opened), _t(closed)
-        rows.append({"seq": seq, "simulations_s": round(last[eid] - opened, 4),
-                     "tell_s": round(closed - last[eid], 4), "ask_s": round(opened - previous, 4)})
-        previous = closed
+    study, evals, store = load_study_dir(directory, with_store=True)
+    rows, previous = [], study.started_at
+    worker_s, batches = 0.0, 0
+    for e in evals:
+        done = store.batches(e.id)
+        last = max(b.finished_at for b in done if b.finished_at is not None)
+        worker_s += sum(b.seconds or 0.0 for b in done)
+        batches += len(done)
+        rows.append({"seq": e.seq,
+                     "simulations_s": round((last - e.started_at).total_seconds(), 4),
+                     "tell_s": round((e.finished_at - last).total_seconds(), 4),
+                     "ask_s": round((e.started_at - previous).total_seconds(), 4)})
+        previous = e.finished_at
     total = {k: round(sum(r[k] for r in rows), 1) for k in ("simulations_s", "tell_s", "ask_s")}
-    return {"wall_s": round(end - start, 1), **total, "evaluations": len(rows),
-            "worker_seconds": round(worker_s or 0.0, 1), "batches": batches,
+    end = study.finished_at or previous
+    return {"wall_s": round((end - study.started_at).total_seconds(), 1), **total,
+            "evaluations": len(rows), "worker_seconds": round(worker_s, 1), "batches": batches,
             "per_evaluation": rows}
 
 
