@@ -102,25 +102,27 @@ def test_each_value_is_applied_at_once_and_the_freed_slot_asked_with_it():
     assert d.position == (0, 4)  # the oldest running context, four of its values told
 
 
-def test_the_same_order_of_tells_gives_the_same_study_another_order_another():
+@pytest.fixture(scope="module")
+def uninterrupted():
+    """One asynchronous study driven whole, tells in the order of the requests (``drive``)."""
     sp = spec_2d(parallel=ASYNC)
-    a, b, c = StudyDriver(sp), StudyDriver(sp), StudyDriver(sp)
-    ta, tb, tc = drive(a), drive(b), drive(c, pick=newest)
+    d = StudyDriver(sp)
+    return drive(d), d.policy.to_json()
+
+
+def test_the_same_order_of_tells_gives_the_same_study_another_order_another(uninterrupted):
+    sp = spec_2d(parallel=ASYNC)
+    ta, policy_a = uninterrupted
+    b, c = StudyDriver(sp), StudyDriver(sp)
+    tb, tc = drive(b), drive(c, pick=newest)
     assert [o.request for o in ta] == [o.request for o in tb]
-    assert a.policy.to_json() == b.policy.to_json()
+    assert policy_a == b.policy.to_json()
     za = {(o.request.outer, o.request.inner): o.request.z for o in ta}
     zc = {(o.request.outer, o.request.inner): o.request.z for o in tc}
     first = [(r.outer, r.inner) for r in StudyDriver(sp).ask_batch()]
     assert [za[p] for p in first] == [zc[p] for p in first]  # asked before any tell
     assert za != zc and za.keys() == zc.keys()
     assert len(tc) == sp.total_evaluations
-
-
-@pytest.fixture(scope="module")
-def uninterrupted():
-    sp = spec_2d(parallel=ASYNC)
-    d = StudyDriver(sp)
-    return drive(d), d.policy.to_json()
 
 
 @pytest.mark.parametrize("m", [3, 9, 16])
