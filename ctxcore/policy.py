@@ -144,7 +144,7 @@ class Policy:
 
     def mean(self, theta: np.ndarray | list[float], clip: bool = True) -> np.ndarray:
         """``μ_s(θ)`` alone, what a controller applies: ``predict(θ, clip).mean`` bit for bit,
-        without the covariance (about a third of the cost of :meth:`predict` at one context).
+        without the covariance (about half the cost of :meth:`predict` at one context).
 
         Args:
             theta: one context ``(d_θ,)`` or several ``(n, d_θ)``, in actual units.
