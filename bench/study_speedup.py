@@ -25,16 +25,24 @@ from services.api.db import Database
 from services.api.store import Store
 
 
-def load_study_dir(directory: Path, with_store: bool = False) -> Any:
-    """The one study of a `ctx run` directory and its finished evaluations in request order
-    (and the store, to read more, with ``with_store``)."""
+def open_study_dir(directory: Path) -> tuple[Store, Any]:
+    """The store of a `ctx run` directory and its one study."""
     store = Store(Database(f"sqlite:///{(directory / 'ctx.db').resolve()}"))
     studies, count = store.list_studies(10, 0)
     if count != 1:
         raise SystemExit(f"{directory}/ctx.db holds {count} studies; expected the one of ctx run")
-    study = studies[0]
-    rows = [r for r in store.all_evaluations(study.id) if r.status == "done"]
-    return (study, rows, store) if with_store else (study, rows)
+    return store, studies[0]
+
+
+def done_evaluations(store: Store, study: Any) -> list[Any]:
+    """A study's finished evaluations in request order."""
+    return [r for r in store.all_evaluations(study.id) if r.status == "done"]
+
+
+def load_study_dir(directory: Path) -> tuple[Any, list[Any]]:
+    """The one study of a `ctx run` directory and its finished evaluations in request order."""
+    store, study = open_study_dir(directory)
+    return study, done_evaluations(store, study)
 
 
 def _gaps(rows: list[Any]) -> list[float]:

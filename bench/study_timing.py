@@ -22,14 +22,14 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.study_speedup import load_study_dir  # noqa: E402
+from bench.study_speedup import done_evaluations, open_study_dir  # noqa: E402
 
 
 def breakdown(directory: Path) -> dict[str, Any]:
-    study, evals, store = load_study_dir(directory, with_store=True)
+    store, study = open_study_dir(directory)
     rows, previous = [], study.started_at
     worker_s, batches = 0.0, 0
-    for e in evals:
+    for e in done_evaluations(store, study):
         done = store.batches(e.id)
         last = max(b.finished_at for b in done if b.finished_at is not None)
         worker_s += sum(b.seconds or 0.0 for b in done)

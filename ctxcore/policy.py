@@ -119,6 +119,10 @@ class Policy:
         f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
         return kernel_values(self._kind, scaled_distances(f, self._Xf)) * self._s[:, None, None]
 
+    def _mean_icm(self, ks: np.ndarray) -> np.ndarray:
+        """Means ``(n, Q)`` from the shared kernel's ``k*`` ``(n, N)`` (ICM or one output)."""
+        return self._loc + (self._m + ks @ self._W) * self._scale
+
     def _mean_independent(self, ks: np.ndarray) -> np.ndarray:
         return self._loc + (self._m + np.einsum("qnj,jq->nq", ks, self._W)) * self._scale
 
@@ -157,7 +161,7 @@ class Policy:
         if self._independent:
             mean = self._mean_independent(self._k_star_independent(u))
         else:
-            mean = self._loc + (self._m + self._k_star(u) @ self._W) * self._scale
+            mean = self._mean_icm(self._k_star(u))
         if clip:
             mean = np.clip(mean, self.variables.low, self.variables.high)
         return mean[0] if single else mean
@@ -178,7 +182,7 @@ class Policy:
             mean, cov = self._predict_independent(u)
         else:
             ks = self._k_star(u)  # (n, N)
-            mean = self._loc + (self._m + ks @ self._W) * self._scale
+            mean = self._mean_icm(ks)
             # (k*⊗B)ᵀ, data-major, for each context: (n, N·Q, Q)
             kb = (ks[:, :, None, None] * self._B).reshape(len(T), -1, self._q)
             v = self._Linv @ kb
