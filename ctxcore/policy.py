@@ -3,9 +3,10 @@
 ``Policy.predict(θ)`` returns the adapted parameters ``μ_s(θ)`` with their covariance ``Σ_s(θ)``
 (paper eq. 3) from a JSON artifact holding the training inputs, the precomputed weights
 ``W = (K⊗B + I⊗D)⁻¹ (Y − m)`` arranged per output (``D`` the diagonal of per-output noise
-variances; eq. 3 is the case ``D = σ²I``), the inverse of the Cholesky factor of that matrix,
-the kernel hyperparameters and the normalizations. A controller can load it and
-predict locally, with no torch and no network in its loop.
+variances; eq. 3 is the case ``D = σ²I``; with ``model: "lmc"`` the kernel is
+``Σ_c K_c⊗B_c`` and the weights are per component), the inverse of the Cholesky factor of that
+matrix, the kernel hyperparameters and the normalizations. A controller can load it and predict
+locally, with no torch and no network in its loop.
 """
 
 from __future__ import annotations
@@ -89,8 +90,13 @@ class Policy:
                         for layer in k.get("layers", [])]
         self._B = np.asarray(artifact["B"], float)
         self._independent = artifact.get("model") == "independent"
+        self._lmc = artifact.get("model") == "lmc"
         x = np.asarray(artifact["train_x"], float)
-        if self._independent:  # one GP per output: (Q, d) lengthscales, (Q, N, N) factors
+        if self._lmc:  # one kernel per component: (C, d) lengthscales, (C, Q, Q) B_c
+            self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float)
+            self._Xf = x[None, :, :] * self._inv_ls[:, None, :]
+            self._Bc = np.asarray(artifact["B_components"], float)
+        elif self._independent:  # one GP per output: (Q, d) lengthscales, (Q, N, N) factors
             self._inv_ls = 1.0 / np.asarray(k["lengthscale"], float)
             self._Xf = x[None, :, :] * self._inv_ls[:, None, :]
             self._s = np.diagonal(self._B).copy()
@@ -118,6 +124,22 @@ class Policy:
         """Each output's ``k*`` ``(Q, n, N)``, times its signal variance."""
         f = u[None, :, :] * self._inv_ls[:, None, :]  # (Q, n, d)
         return kernel_values(self._kind, scaled_distances(f, self._Xf)) * self._s[:, None, None]
+
+    def _k_star_lmc(self, u: np.ndarray) -> np.ndarray:
+        """Each component's ``k*`` ``(C, n, N)``."""
+        f = u[None, :, :] * self._inv_ls[:, None, :]  # (C, n, d)
+        return kernel_values(self._kind, scaled_distances(f, self._Xf))
+
+    def _mean_lmc(self, ks: np.ndarray) -> np.ndarray:
+        return self._loc + (self._m + np.einsum("cnj,cjq->nq", ks, self._W)) * self._scale
+
+    def _predict_lmc(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``(n, Q)`` and covariance ``(n, Q, Q)`` of the LMC."""
+        ks = self._k_star_lmc(u)
+        # (Σ_c k*_c ⊗ B_c)ᵀ, data-major, for each context: (n, N·Q, Q)
+        kb = np.einsum("cnj,cst->njst", ks, self._Bc).reshape(len(u), -1, self._q)
+        v = self._Linv @ kb
+        return self._mean_lmc(ks), (self._B - np.swapaxes(v, 1, 2) @ v) * self._cov_scale
 
     def _mean_icm(self, ks: np.ndarray) -> np.ndarray:
         """Means ``(n, Q)`` from the shared kernel's ``k*`` ``(n, N)`` (ICM or one output)."""
@@ -158,7 +180,9 @@ class Policy:
             ``(d_z,)`` or ``(n, d_z)``.
         """
         T, u, single = self._unit(theta)
-        if self._independent:
+        if self._lmc:
+            mean = self._mean_lmc(self._k_star_lmc(u))
+        elif self._independent:
             mean = self._mean_independent(self._k_star_independent(u))
         else:
             mean = self._mean_icm(self._k_star(u))
@@ -178,7 +202,9 @@ class Policy:
             ``(d_z, d_z)`` or ``(n, d_z, d_z)``, ``in_domain`` a bool or ``(n,)``.
         """
         T, u, single = self._unit(theta)
-        if self._independent:
+        if self._lmc:
+            mean, cov = self._predict_lmc(u)
+        elif self._independent:
             mean, cov = self._predict_independent(u)
         else:
             ks = self._k_star(u)  # (n, N)

@@ -254,9 +254,11 @@ class SolutionModelSpec(_Model):
     """The solution model ``GP_s(θ) → z*``; ``dkl`` trains an MLP feature map with Adam."""
 
     kernel: Literal["matern32", "rbf", "dkl"] = "matern32"
-    #: several variables: ``icm`` (paper eq. 2, one data kernel shared by every output) or
+    #: several variables: ``icm`` (paper eq. 2, one data kernel shared by every output),
     #: ``independent`` (one GP per output, each with its own lengthscales; not with ``dkl``)
-    outputs: Literal["icm", "independent"] = "icm"
+    #: or ``lmc`` (linear model of coregionalization: ``Σ_c B_c ⊗ K_c``, one component per
+    #: output, each with its own lengthscales; correlated outputs; not with ``dkl``)
+    outputs: Literal["icm", "independent", "lmc"] = "icm"
     #: ``learned``: one noise variance per output, fitted; ``argmax_spread``: each solution's
     #: own noise, the spread of ``argmax_z`` over posterior draws of GP_o at its context, so
     #: that a context where z* is not identifiable does not drag the policy (with constraints:
@@ -333,18 +335,20 @@ class StudySpec(_Model):
     @model_validator(mode="after")
     def _compatible_options(self) -> StudySpec:
         sm = self.solution_model
-        if sm.outputs == "independent" and sm.kernel == "dkl":
-            raise ValueError("solution_model.outputs 'independent' does not go with kernel "
+        if sm.outputs in ("independent", "lmc") and sm.kernel == "dkl":
+            raise ValueError(f"solution_model.outputs {sm.outputs!r} does not go with kernel "
                              "'dkl' (a deep kernel is shared by every output): use outputs "
                              "'icm' or kernel 'matern32'/'rbf'")
         if sm.noise == "argmax_spread" and (sm.kernel == "dkl" or (
-                len(self.variables) > 1 and sm.outputs == "icm")):
+                len(self.variables) > 1 and sm.outputs in ("icm", "lmc"))):
             raise ValueError("solution_model.noise 'argmax_spread' needs solution_model.outputs "
                              "'independent' (or one variable) and a matern32/rbf kernel")
-        if self.outer.sampling == "ipv" and len(self.variables) > 1 and sm.outputs == "icm":
+        if (self.outer.sampling == "ipv" and len(self.variables) > 1
+                and sm.outputs in ("icm", "lmc")):
             raise ValueError("outer.sampling 'ipv' with several variables needs "
-                             "solution_model.outputs 'independent' (the ICM model cannot be "
-                             "conditioned on a fantasy solution)")
+                             "solution_model.outputs 'independent' (its exact update of the "
+                             "integrated variance holds for uncorrelated outputs, not for the "
+                             "ICM or LMC)")
         if self.objective.constraints and (self.inner.acquisition != "qlognei" or
                                            self.inner.returns != "best_evaluated_mean"):
             raise ValueError("objective.constraints need inner.acquisition 'qlognei' (UCB "

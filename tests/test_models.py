@@ -158,7 +158,7 @@ def test_policy_numpy_equals_torch_posterior(kernel, q):
 
 
 @pytest.mark.parametrize("kernel,outputs", [("matern32", "icm"), ("dkl", "icm"),
-                                            ("matern52", "independent")])
+                                            ("matern52", "independent"), ("rbf", "lmc")])
 def test_policy_mean_is_predict_mean_bit_for_bit(kernel, outputs):
     """``Policy.mean`` (the controller's fast path) is ``predict(...).mean`` exactly, clipped or
     not, at one context and at many, including contexts outside the box (where the clip acts)."""

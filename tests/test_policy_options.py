@@ -5,6 +5,7 @@ CGP-UCB's β against its formula, and the spec errors of bad combinations."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 
@@ -262,6 +263,82 @@ def test_independent_outputs_learn_their_own_lengthscales():
     assert err_ind < err_icm
 
 
+def test_lmc_posterior_equals_its_closed_form_and_learns_two_lengthscales():
+    """LMC: mean and covariance (torch, and the numpy policy) equal
+    ``m + K*ᵀ A⁻¹ (y − m)`` and ``Σ_c B_c − K*ᵀ A⁻¹ K*`` with ``A = Σ_c K_c ⊗ B_c + I ⊗ D``,
+    built here from the fitted hyperparameters; on data with one fast and one slow output a
+    component takes each lengthscale, and the fast output beats the ICM's."""
+    from ctxcore.models.common import DTYPE
+    from ctxcore.models.solution import joint_covariance
+
+    T, Z = two_scale_data()
+    sm = SolutionModel(C2, V2, outputs="lmc")
+    for t, z in zip(T, Z, strict=True):
+        sm.add(t, z)
+    sm.fit(0)
+    m = sm.model
+    with torch.no_grad():
+        ls, Bc = (a.numpy() for a in m.components())
+        D = m.likelihood.task_noises.numpy().ravel()
+        mc = np.array([float(c.constant) for c in m.mean_module.base_means])
+        y_mean = m.outcome_transform.means.numpy().ravel()
+        y_std = m.outcome_transform.stdvs.numpy().ravel()
+    n, Q = len(T), 2
+    Ys = (Z - y_mean) / y_std  # the standardized targets (V2 is the unit box)
+    A = sum(np.kron(matern32(T, T, ls[c]), Bc[c]) for c in range(Q)) + np.kron(np.eye(n),
+                                                                                 np.diag(D))
+    Tt = np.random.default_rng(1).random((30, 2))
+    policy = Policy(sm.export())
+    pred = policy.predict(Tt, clip=False)
+    mu, cov = sm.posterior(Tt)
+    with torch.no_grad():
+        cov_t = joint_covariance(m, torch.tensor(Tt, dtype=DTYPE).unsqueeze(-2)).numpy()
+    for i, x in enumerate(Tt):
+        ks = sum(np.kron(matern32(x[None], T, ls[c]), Bc[c]) for c in range(Q))  # Q x NQ
+        mean_std = mc + ks @ np.linalg.solve(A, (Ys - mc).reshape(-1))
+        sigma = Bc.sum(0) - ks @ np.linalg.solve(A, ks.T)
+        np.testing.assert_allclose(cov_t[i], sigma, rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(mu[i], y_mean + mean_std * y_std, atol=1e-9)
+        np.testing.assert_allclose(pred.mean[i], y_mean + mean_std * y_std, atol=1e-9)
+        np.testing.assert_allclose(pred.cov[i], sigma * np.outer(y_std, y_std), atol=1e-12)
+    np.testing.assert_array_equal(policy.mean(Tt, clip=False), pred.mean)
+    # one component carries the fast output (θ_a short, θ_b long), the other the slow one (θ_a
+    # long, θ_b short): lengthscales an ICM's single shared kernel cannot have
+    fast = int(np.argmax(Bc[:, 0, 0]))
+    slow = 1 - fast
+    assert Bc[slow, 1, 1] > Bc[fast, 1, 1]
+    assert ls[slow, 0] > 5 * ls[fast, 0] and ls[fast, 1] > 5 * ls[slow, 1]
+    icm = SolutionModel(C2, V2, outputs="icm")
+    for t, z in zip(T, Z, strict=True):
+        icm.add(t, z)
+    icm.fit(0)
+    truth = np.stack([0.5 + 0.4 * np.sin(8 * Tt[:, 0]), 0.5 + 0.1 * Tt[:, 1]], 1)
+    err_icm = np.abs(Policy(icm.export()).predict(Tt, clip=False).mean - truth).mean(0)
+    assert np.abs(pred.mean - truth).mean(0)[0] < err_icm[0]
+
+
+def small_reference_spec(solution_model: dict) -> StudySpec:
+    """A 4 × 2 study of the reference's Example 2 with the given solution model."""
+    return StudySpec.model_validate({
+        "name": "t", "objective": {"name": "synthetic.nonsmooth_reference", "simulations": 1,
+                                   "batch_size": 1},
+        "contexts": [{"name": "t1", "low": -5, "high": 5}, {"name": "t2", "low": -10,
+                                                              "high": 10}],
+        "variables": [{"name": "z1", "low": -5, "high": 10}, {"name": "z2", "low": 0,
+                                                               "high": 15}],
+        "outer": {"iterations": 4, "initial": 2}, "inner": {"iterations": 2, "initial": 3},
+        "solution_model": solution_model})
+
+
+def test_lmc_study_restores_exactly():
+    sp = small_reference_spec({"outputs": "lmc"})
+    res = run_study(sp)
+    assert json.loads(res.policy.to_json())["model"] == "lmc" and len(res.solutions) == 4
+    obs = [Observation(e.request, e.value) for e in res.evaluations]
+    assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
+    assert StudyDriver.restore(sp, obs).policy.to_json() == res.policy.to_json()
+
+
 def test_ipv_equals_brute_force_integral():
     """ipv(θ) = −mean over the Sobol points m of Var[f(m) | data ∪ {θ}] (noise at θ), from the
     fitted hyperparameters by a refit in numpy, for one output and, summed in standardized
@@ -345,6 +422,13 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
     ({"inner": {"delta": 0.0}}, "inner.delta"),
     ({"objective": {"outcomes": {"g": {"transform": "sqrt"}}}}, "objective.outcomes.g"),
     ({"solution_model": {"outputs": "lmc2"}}, "solution_model.outputs"),
+    ({"solution_model": {"kernel": "dkl", "outputs": "lmc"}}, "solution_model.outputs 'lmc'"),
+    ({"solution_model": {"outputs": "lmc", "noise": "argmax_spread"},
+      "variables": [{"name": "x", "low": 0, "high": 1}, {"name": "y", "low": 0, "high": 1}]},
+     "solution_model.noise"),
+    ({"outer": {"sampling": "ipv"}, "solution_model": {"outputs": "lmc"},
+      "variables": [{"name": "x", "low": 0, "high": 1}, {"name": "y", "low": 0, "high": 1}]},
+     "outer.sampling"),
     ({"solution_model": {"noise": "argmax_spread", "kernel": "dkl"}},
      "solution_model.noise"),
     ({"surrogate": {"refit_every": 0}}, "surrogate.refit_every"),
@@ -506,15 +590,7 @@ def test_solution_noise_discounts_an_unidentifiable_solution():
 
 
 def test_argmax_spread_study_restores_exactly():
-    sp = StudySpec.model_validate({
-        "name": "t", "objective": {"name": "synthetic.nonsmooth_reference", "simulations": 1,
-                                   "batch_size": 1},
-        "contexts": [{"name": "t1", "low": -5, "high": 5}, {"name": "t2", "low": -10,
-                                                              "high": 10}],
-        "variables": [{"name": "z1", "low": -5, "high": 10}, {"name": "z2", "low": 0,
-                                                               "high": 15}],
-        "outer": {"iterations": 4, "initial": 2}, "inner": {"iterations": 2, "initial": 3},
-        "solution_model": {"outputs": "independent", "noise": "argmax_spread"}})
+    sp = small_reference_spec({"outputs": "independent", "noise": "argmax_spread"})
     res = run_study(sp)
     assert all(s.z_var is not None and len(s.z_var) == 2 for s in res.solutions)
     obs = [Observation(e.request, e.value) for e in res.evaluations]

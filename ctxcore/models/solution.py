@@ -6,9 +6,12 @@ of full rank, learned, and a learned noise variance per output (eq. 3 has one sh
 outputs of different precision are common, e.g. one controller weight pinned down and another
 barely identifiable). ``outputs="independent"``: a batched ``SingleTaskGP``, one GP per output
 with its own lengthscales, outputscale and noise (the ICM shares one data kernel ``K``, so one
-output's lengthscale is forced on the others). The base kernel ``K`` is Matérn 3/2, RBF, or a
-deep kernel (an MLP with three hidden layers of 64 units feeding an RBF, trained jointly with
-Adam; ICM only).
+output's lengthscale is forced on the others). ``outputs="lmc"``: the linear model of
+coregionalization ``Σ_c B_c ⊗ K_c``, one component per output, each with its own lengthscales
+and ``B_c = w_c w_cᵀ + diag(v_c)``: outputs correlated as in the ICM, each free to follow its
+own lengthscales as independent GPs (both are special cases). The base kernel ``K`` is
+Matérn 3/2, RBF, or a deep kernel (an MLP with three hidden layers of 64 units feeding an RBF,
+trained jointly with Adam; ICM only).
 
 Inputs are the contexts normalized to the unit cube; outputs are ``z*`` normalized to the unit
 cube of the variables, then standardized per output.
@@ -22,13 +25,17 @@ import numpy as np
 import torch
 from botorch.acquisition import AcquisitionFunction
 from botorch.models import KroneckerMultiTaskGP, SingleTaskGP
+from botorch.models.gpytorch import GPyTorchModel
 from botorch.models.model import Model
 from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
 from botorch.utils.transforms import t_batch_mode_transform
 from gpytorch.constraints import GreaterThan
-from gpytorch.kernels import Kernel
+from gpytorch.distributions import MultitaskMultivariateNormal
+from gpytorch.kernels import Kernel, LCMKernel
 from gpytorch.likelihoods import MultitaskGaussianLikelihood
+from gpytorch.means import ConstantMean, MultitaskMean
+from gpytorch.models import ExactGP
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
@@ -94,6 +101,41 @@ def observation_noise(model: Model) -> Tensor:
     lik = model.likelihood
     noise = lik.task_noises if hasattr(lik, "task_noises") else lik.noise
     return noise.reshape(model.num_outputs, -1).mean(-1)
+
+
+class LMCGP(ExactGP, GPyTorchModel):
+    """Exact multi-output GP with the linear-model-of-coregionalization kernel
+    ``K((θ, s), (θ', t)) = Σ_c B_c[s, t] k_c(θ, θ')`` (GPyTorch's ``LCMKernel``: one
+    ``MultitaskKernel`` per component, ``B_c = w_c w_cᵀ + diag(v_c)``), a constant mean and a
+    learned noise variance per output, outputs standardized.
+
+    Written here because BoTorch has no exact LMC model: its ``KroneckerMultiTaskGP`` is the
+    one-component case and relies on the Kronecker structure a sum of components breaks (and
+    GPyTorch's ``LMCVariationalStrategy`` is variational). A solution model holds at most a
+    few hundred ``N·Q`` values, where a dense Cholesky is cheap. ``self(X)`` in eval mode is
+    GPyTorch's exact prediction of the latent outputs; ``posterior`` is BoTorch's.
+    """
+
+    def __init__(self, train_X: Tensor, train_Y: Tensor, kernels: list[Kernel],
+                 likelihood: MultitaskGaussianLikelihood) -> None:
+        q = train_Y.shape[-1]
+        transform = Standardize(m=q)
+        train_Y, _ = transform(train_Y)
+        super().__init__(train_X, train_Y, likelihood)
+        self._num_outputs = q
+        self.mean_module = MultitaskMean(ConstantMean(), num_tasks=q)
+        self.covar_module = LCMKernel(kernels, num_tasks=q, rank=1)
+        self.outcome_transform = transform
+
+    def forward(self, x: Tensor) -> MultitaskMultivariateNormal:
+        return MultitaskMultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+    def components(self) -> tuple[Tensor, Tensor]:
+        """``(C, d)`` lengthscales and ``(C, Q, Q)`` coregionalization matrices ``B_c``."""
+        parts = self.covar_module.covar_module_list
+        ls = torch.stack([m.data_covar_module.lengthscale.reshape(-1) for m in parts])
+        B = torch.stack([m.task_covar_module.covar_matrix.to_dense() for m in parts])
+        return ls, B
 
 
 class PosteriorLogDet(AcquisitionFunction):
@@ -180,7 +222,7 @@ class SolutionModel(HyperparameterBacked):
     def __init__(self, contexts: Box, variables: Box, *, kernel: str = "matern32",
                  outputs: str = "icm", noise: str = "learned", dkl_steps: int = 300,
                  dkl_lr: float = 0.01) -> None:
-        if outputs == "independent" and kernel == "dkl":
+        if outputs in ("independent", "lmc") and kernel == "dkl":
             raise ValueError("a deep kernel is shared across outputs: use outputs='icm'")
         self.contexts = contexts
         self.variables = variables
@@ -258,6 +300,9 @@ class SolutionModel(HyperparameterBacked):
             num_tasks=self.q, rank=0, has_global_noise=False, noise_prior=noise_prior,
             noise_constraint=GreaterThan(1e-6, transform=None, initial_value=noise_prior.mode),
         )
+        if self.outputs == "lmc":
+            kernels = [base_kernel(self.kernel, None, self.contexts.dim) for _ in range(self.q)]
+            return LMCGP(X, Y, kernels, likelihood)
         return KroneckerMultiTaskGP(X, Y, likelihood=likelihood, data_covar_module=kernel,
                                     rank=self.q, outcome_transform=Standardize(m=self.q))
 
@@ -306,7 +351,7 @@ class SolutionModel(HyperparameterBacked):
         """``ipv`` over the uniform context distribution, integrated on ``n_points`` scrambled
         Sobol points drawn from ``seed`` (see :class:`PosteriorIPV`)."""
         if self.q > 1 and self.outputs != "independent":
-            raise ValueError("ipv needs independent outputs (the ICM model is not supported)")
+            raise ValueError(f"ipv needs independent outputs (not {self.outputs!r})")
         mc = torch.tensor(sobol(self.contexts.dim, n_points, seed), dtype=DTYPE)
         return PosteriorIPV(self.model, mc)
 
@@ -340,6 +385,8 @@ class SolutionModel(HyperparameterBacked):
         model = self.model
         if isinstance(model, SingleTaskGP) and (model.num_outputs > 1 or self.noise != "learned"):
             return self._export_independent(version=version, study_id=study_id)
+        if isinstance(model, LMCGP):
+            return self._export_lmc(version=version, study_id=study_id)
         with torch.no_grad():
             if isinstance(model, SingleTaskGP):
                 data_k = model.covar_module.base_kernel
@@ -423,5 +470,38 @@ class SolutionModel(HyperparameterBacked):
             "B": np.diag(s).tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
             "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
             "weights": alpha.T.tolist(), "chol_inv": Linv.tolist(),
+            "solutions": self._solutions(),
+        }
+
+    def _export_lmc(self, *, version: int, study_id: str | None) -> dict[str, Any]:
+        """The artifact of the LMC: per component ``c`` its lengthscales and ``B_c``; weights
+        ``α B_c`` per component with ``α = A⁻¹ (Y − m)``, ``A = Σ_c K_c ⊗ B_c + I ⊗ D``
+        (data-major, GPyTorch's order), and the inverse Cholesky factor of ``A``, computed in
+        numpy from the hyperparameters. ``B`` is ``Σ_c B_c``, the prior covariance."""
+        model = self.model
+        with torch.no_grad():
+            ls_t, B_t = model.components()
+            ls, Bc = ls_t.numpy(), B_t.numpy()
+            noise = model.likelihood.task_noises.reshape(-1).numpy()
+            means = np.array([float(m.constant) for m in model.mean_module.base_means])
+            X = model.train_inputs[0].numpy()
+            Y = model.train_targets.numpy()
+            tf = model.outcome_transform
+            y_mean = tf.means.reshape(-1).numpy()
+            y_std = tf.stdvs.reshape(-1).numpy()
+        f = X[None, :, :] / ls[:, None, :]
+        K = kernel_values(self.kernel, scaled_distances(f, f))  # (C, N, N)
+        A = sum(np.kron(K[c], Bc[c]) for c in range(len(Bc))) + np.kron(np.eye(len(X)),
+                                                                         np.diag(noise))
+        Linv = np.linalg.inv(np.linalg.cholesky(A))
+        alpha = (Linv.T @ (Linv @ (Y - means).reshape(-1))).reshape(len(X), -1)
+        return {
+            "format": POLICY_FORMAT, "study_id": study_id, "version": version,
+            "contexts": self.contexts.to_list(), "variables": self.variables.to_list(),
+            "model": "lmc", "kernel": {"type": self.kernel, "lengthscale": ls.tolist()},
+            "B": Bc.sum(0).tolist(), "B_components": Bc.tolist(), "noise": noise.tolist(),
+            "mean_constant": means.tolist(), "y_mean": y_mean.tolist(),
+            "y_std": y_std.tolist(), "train_x": X.tolist(),
+            "weights": (alpha[None] @ Bc).tolist(), "chol_inv": Linv.tolist(),
             "solutions": self._solutions(),
         }
