@@ -246,7 +246,8 @@ class StudyDriver:
         sm = spec.solution_model
         self.solution_model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
                                             outputs=sm.outputs, noise=sm.noise,
-                                            dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr)
+                                            dkl_steps=sm.dkl_steps, dkl_lr=sm.dkl_lr,
+                                            distribution=spec.context_distribution)
         self.history: list[Observation] = []
         self.solutions: list[Solution] = []
         self.policy: Policy | None = None
@@ -518,7 +519,7 @@ class StudyDriver:
             return model.next_context(outer.sampling, seed=derive(self.spec.seed, "outer", j))
         if outer.sampling == "random":
             rng = np.random.default_rng(derive(self.spec.seed, "random-context", j))
-            return self.contexts.from_unit(rng.random(self.contexts.dim))
+            return self.solution_model.distribution.sample(rng)
         if outer.sampling == "grid":
             return self._grid_context(running)
         raise StudyStateError(f"outer.sampling {outer.sampling!r} does not run in parallel")
@@ -563,14 +564,14 @@ class StudyDriver:
             return self._regret_context(j)
         if outer.sampling == "random":
             rng = np.random.default_rng(derive(self.spec.seed, "random-context", j))
-            return self.contexts.from_unit(rng.random(self.contexts.dim))
+            return self.solution_model.distribution.sample(rng)
         return self._grid_context()
 
     def _regret_context(self, j: int, n_contexts: int = REGRET_CONTEXTS,
                         n_z: int = REGRET_Z, chunk: int = 16) -> np.ndarray:
         """The candidate context where the policy looks worst: ``argmax_θ max_z UCB_o(z, θ) −
-        μ_o(π(θ), θ)``, UCB with ``2σ_o``, over ``n_contexts`` Sobol contexts and ``n_z`` Sobol
-        z (plus the policy's own z).
+        μ_o(π(θ), θ)``, UCB with ``2σ_o``, over ``n_contexts`` Sobol contexts (mapped to the
+        context distribution) and ``n_z`` Sobol z (plus the policy's own z).
 
         Value-aware where log-det and trace are not: a context where ``J`` barely depends on z
         has no gap to close, however uncertain the solution model is there; an unexplored one
@@ -579,8 +580,8 @@ class StudyDriver:
         cheap (the posterior mean at ``n_contexts × (n_z + 1)`` points).
         """
         assert self.policy is not None  # after the Sobol contexts: at least one solution
-        thetas = self.contexts.from_unit(sobol(self.contexts.dim, n_contexts,
-                                               derive(self.spec.seed, "regret-contexts", j)))
+        thetas = self.contexts.from_unit(self.solution_model.distribution.from_uniform(
+            sobol(self.contexts.dim, n_contexts, derive(self.spec.seed, "regret-contexts", j))))
         zs = self.variables.from_unit(sobol(self.variables.dim, n_z,
                                             derive(self.spec.seed, "regret-z", j)))
         policy_z = self.policy.predict(thetas).mean  # (n_contexts, d_z), clipped to the box

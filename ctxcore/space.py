@@ -133,3 +133,39 @@ class Box:
     def __repr__(self) -> str:
         inner = ", ".join(f"{d.name}∈[{d.low:g}, {d.high:g}]" for d in self.dims)
         return f"Box({inner})"
+
+
+class ContextDistribution:
+    """Where the contexts occur when the policy runs: uniform over the box (the default), or
+    each context normal with a given mean and standard deviation (actual units), independent,
+    truncated to the box. It weighs what the study learns: ``ipv`` integrates GP_s's variance
+    over it, ``random`` draws from it, ``regret`` takes its candidate contexts from it (the
+    first Sobol contexts, ``grid`` and the log-det/trace argmax stay over the whole box).
+
+    Points are made from uniform variates ``u ∈ [0, 1)^d`` by the inverse CDF of each
+    dimension, so a scrambled Sobol set stays a low-discrepancy set of the distribution.
+    """
+
+    def __init__(self, box: Box, mean: Sequence[float] | None = None,
+                 std: Sequence[float] | None = None) -> None:
+        self.box = box
+        self.uniform = mean is None
+        if not self.uniform:
+            # in unit-cube coordinates, where the truncation is [0, 1] in every dimension
+            self._m = (np.asarray(mean, float) - box.low) / box.width
+            self._s = np.asarray(std, float) / box.width
+
+    def from_uniform(self, u: np.ndarray) -> np.ndarray:
+        """Unit-cube points ``(n, d)`` distributed as the contexts, from uniform ``u``."""
+        u = np.asarray(u, float)
+        if self.uniform:
+            return u
+        from scipy.stats import truncnorm  # here: importing scipy.stats costs ~0.4 s a process
+
+        a, b = -self._m / self._s, (1.0 - self._m) / self._s
+        return np.clip(truncnorm.ppf(u, a, b, loc=self._m, scale=self._s), 0.0, 1.0)
+
+    def sample(self, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+        """Contexts in actual units: one ``(d,)`` (``n`` None) or ``(n, d)``."""
+        u = rng.random(self.box.dim if n is None else (n, self.box.dim))
+        return self.box.from_unit(self.from_uniform(u))

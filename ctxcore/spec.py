@@ -15,10 +15,18 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 
 from ctxcore.errors import CtxError, SpecError, validation_message
-from ctxcore.space import MAX_DIMS, Box, Dim
+from ctxcore.space import MAX_DIMS, Box, ContextDistribution, Dim
 
 #: Documented upper limits; a spec above them is refused rather than run for days.
 MAX_OUTER_ITERATIONS = 500
@@ -169,6 +177,32 @@ class ObjectiveSpec(_Model):
         return self
 
 
+class NormalContexts(_Model):
+    """Each context normal with this mean and standard deviation (actual units, one value per
+    context), independent, truncated to the context box."""
+
+    type: Literal["normal"]
+    mean: list[Annotated[float, Field(allow_inf_nan=False)]]
+    std: list[Annotated[float, Field(gt=0, allow_inf_nan=False)]]
+
+
+def _distribution_tag(v: Any) -> str | None:
+    if isinstance(v, str):
+        return v
+    if isinstance(v, dict):
+        return v.get("type")
+    return getattr(v, "type", None)
+
+
+#: ``"uniform"`` or a ``NormalContexts``, told apart by ``type`` so that an error names only
+#: the form meant
+ContextDistributionSpec = Annotated[
+    Annotated[Literal["uniform"], Tag("uniform")] | Annotated[NormalContexts, Tag("normal")],
+    Discriminator(_distribution_tag, custom_error_type="context_distribution",
+                  custom_error_message="should be 'uniform' or {type: normal, mean: [...], "
+                                       "std: [...]}")]
+
+
 class OuterSpec(_Model):
     """Outer loop (paper Alg. 2): how many contexts, how many of them Sobol, and how to pick."""
 
@@ -179,7 +213,10 @@ class OuterSpec(_Model):
     #: ``regret``: value-aware, the context where the surrogate's optimistic best
     #: ``max_z μ_o + 2σ_o`` most exceeds ``μ_o`` at the current policy's z (see the driver)
     sampling: Literal["logdet", "trace", "ipv", "regret", "random", "grid"] = "logdet"
-    context_distribution: Literal["uniform"] = "uniform"
+    #: where contexts occur when the policy runs (``ctxcore.space.ContextDistribution``):
+    #: ``uniform`` over the box, or ``{type: normal, mean: [...], std: [...]}``; ``ipv``
+    #: integrates over it, ``random`` draws from it, ``regret`` takes its candidates from it
+    context_distribution: ContextDistributionSpec = "uniform"
 
     @model_validator(mode="after")
     def _initial_le_iterations(self) -> OuterSpec:
@@ -392,7 +429,26 @@ class StudySpec(_Model):
         if self.surrogate.noise == "known" and self.objective.simulations < 2:
             raise ValueError("surrogate.noise 'known' estimates each evaluation's noise from "
                              "its runs: it needs objective.simulations >= 2 (or use 'learned')")
+        dist = self.outer.context_distribution
+        if not isinstance(dist, str):
+            names = [c.name for c in self.contexts]
+            for field in ("mean", "std"):
+                if len(getattr(dist, field)) != len(names):
+                    raise ValueError(
+                        f"outer.context_distribution.{field} has {len(getattr(dist, field))} "
+                        f"values, expected one per context ({', '.join(names)})")
+            for c, m in zip(self.contexts, dist.mean, strict=True):
+                if not c.low <= m <= c.high:
+                    raise ValueError(f"outer.context_distribution.mean of {c.name!r} is {m:g}, "
+                                     f"outside its range [{c.low:g}, {c.high:g}]")
         return self
+
+    @property
+    def context_distribution(self) -> ContextDistribution:
+        dist = self.outer.context_distribution
+        if isinstance(dist, str):
+            return ContextDistribution(self.context_box)
+        return ContextDistribution(self.context_box, dist.mean, dist.std)
 
     @property
     def context_box(self) -> Box:

@@ -383,6 +383,96 @@ def test_ipv_equals_brute_force_integral():
         assert C2.contains(sm.next_context("ipv", seed=7))
 
 
+def _truncnorm_cdf(x: np.ndarray, m: float, s: float) -> np.ndarray:
+    """The CDF of a normal (m, s) truncated to [0, 1], from math.erf (not scipy)."""
+    def phi(v: float) -> float:
+        return 0.5 * (1.0 + math.erf(v / math.sqrt(2.0)))
+    lo, hi = phi(-m / s), phi((1.0 - m) / s)
+    return np.array([(phi((v - m) / s) - lo) / (hi - lo) for v in np.ravel(x)])
+
+
+def _truncnorm_pdf(x: np.ndarray, m: float, s: float) -> np.ndarray:
+    def phi(v: float) -> float:
+        return 0.5 * (1.0 + math.erf(v / math.sqrt(2.0)))
+    z = phi((1.0 - m) / s) - phi(-m / s)
+    return np.exp(-0.5 * ((x - m) / s) ** 2) / (s * math.sqrt(2.0 * math.pi)) / z
+
+
+def test_context_distribution_is_the_truncated_normals_inverse_cdf():
+    from ctxcore.space import ContextDistribution
+
+    box = Box.from_bounds([(-5, 5), (0, 20)], names=["a", "b"])
+    dist = ContextDistribution(box, mean=[-4.0, 12.0], std=[2.0, 30.0])
+    u = np.linspace(0.01, 0.99, 25)
+    pts = dist.from_uniform(np.stack([u, u[::-1]], 1))  # unit cube of the box
+    np.testing.assert_allclose(_truncnorm_cdf(pts[:, 0], 0.1, 0.2), u, atol=1e-9)
+    np.testing.assert_allclose(_truncnorm_cdf(pts[:, 1], 0.6, 1.5), u[::-1], atol=1e-9)
+    x = dist.sample(np.random.default_rng(0), 1000)
+    assert box.contains(x).all() and abs(np.median(x[:, 0]) - box.low[0] - 10 * pts[12, 0]) < 0.3
+    uni = ContextDistribution(box)  # uniform: the identity on the unit cube
+    np.testing.assert_array_equal(uni.from_uniform(np.stack([u, u], 1)), np.stack([u, u], 1))
+
+
+def test_ipv_integrates_over_a_normal_context_distribution():
+    """With ``context_distribution: normal``, ipv(θ) is the variance after θ integrated against
+    the truncated normal density: equal (to the Sobol integration error) to a 40 × 40
+    Gauss-Legendre quadrature weighted by the density, and far from the uniform integral."""
+    from ctxcore.space import ContextDistribution
+
+    mean, std = [0.3, 0.7], [0.15, 0.25]
+    T, Z = two_scale_data(12, seed=4)
+    cands = np.random.default_rng(9).random((5, 2))
+    sm = SolutionModel(C2, V2, outputs="independent",
+                       distribution=ContextDistribution(C2, mean, std))
+    for t, z in zip(T, Z, strict=True):
+        sm.add(t, z)
+    sm.fit(0)
+    got = sm.criterion("ipv", cands, seed=7)
+    x, w = np.polynomial.legendre.leggauss(40)
+    x, w = (x + 1) / 2, w / 2
+    nodes = np.array([(a, b) for a in x for b in x])
+    weights = np.outer(w * _truncnorm_pdf(x, mean[0], std[0]),
+                       w * _truncnorm_pdf(x, mean[1], std[1])).ravel()
+    assert abs(weights.sum() - 1) < 1e-9
+    m = sm.model
+    ls = m.covar_module.base_kernel.lengthscale.detach().numpy().reshape(2, 2)
+    s2 = m.covar_module.outputscale.detach().numpy().reshape(2)
+    noise = m.likelihood.noise.detach().numpy().reshape(2)
+    X = np.array(sm.thetas)
+    total = np.zeros(len(cands))
+    for j in range(2):
+        for i, c in enumerate(cands):
+            Xp = np.vstack([X, c])
+            A = s2[j] * matern32(Xp, Xp, ls[j]) + noise[j] * np.eye(len(Xp))
+            Km = s2[j] * matern32(nodes, Xp, ls[j])
+            total[i] += weights @ (s2[j] - np.einsum("ij,ji->i", Km, np.linalg.solve(A, Km.T)))
+    np.testing.assert_allclose(got, -total, rtol=2e-3)  # measured: 3e-4
+    sm.distribution = ContextDistribution(C2)
+    assert np.abs(sm.criterion("ipv", cands, seed=7) / -total - 1).max() > 0.1
+
+
+def test_random_contexts_follow_the_context_distribution():
+    """``random`` sampling draws from the distribution; the uniform default draws what it did
+    before there was one (the box's unit-cube map of the same uniform variates)."""
+    from ctxcore.seeding import derive
+
+    base = {"name": "t", "seed": 3,
+            "objective": {"name": "synthetic.quadratic1d", "simulations": 1, "batch_size": 1},
+            "contexts": [{"name": "t1", "low": 0, "high": 2}],
+            "variables": [{"name": "z1", "low": -1, "high": 2}],
+            "outer": {"iterations": 6, "initial": 1, "sampling": "random"},
+            "inner": {"iterations": 2, "initial": 2}}
+    uni = run_study(StudySpec.model_validate(base))
+    expect = [2 * np.random.default_rng(derive(3, "random-context", j)).random(1)[0]
+              for j in range(1, 6)]
+    np.testing.assert_array_equal([s.theta[0] for s in uni.solutions[1:]], expect)
+    base["outer"]["context_distribution"] = {"type": "normal", "mean": [1.8], "std": [0.05]}
+    narrow = run_study(StudySpec.model_validate(base))
+    thetas = np.array([s.theta[0] for s in narrow.solutions[1:]])
+    assert np.all((thetas > 1.6) & (thetas <= 2.0))  # 4 sd: P(outside) < 1e-4 per context
+    assert narrow.solutions[0].theta == uni.solutions[0].theta  # the Sobol one: over the box
+
+
 def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
     """With one data kernel, log det and trace rank contexts alike (issue #11, cause 4); with
     independent outputs they do not."""
@@ -423,6 +513,13 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
     ({"objective": {"outcomes": {"g": {"transform": "sqrt"}}}}, "objective.outcomes.g"),
     ({"solution_model": {"outputs": "lmc2"}}, "solution_model.outputs"),
     ({"solution_model": {"kernel": "dkl", "outputs": "lmc"}}, "solution_model.outputs 'lmc'"),
+    ({"outer": {"context_distribution": {"type": "normal", "mean": [0.5, 1], "std": [1]}}},
+     "outer.context_distribution.mean has 2 values"),
+    ({"outer": {"context_distribution": {"type": "normal", "mean": [99], "std": [1]}}},
+     "outer.context_distribution.mean of"),
+    ({"outer": {"context_distribution": {"type": "normal", "mean": [0.5], "std": [0]}}},
+     "outer.context_distribution"),
+    ({"outer": {"context_distribution": "beta"}}, "outer.context_distribution"),
     ({"solution_model": {"outputs": "lmc", "noise": "argmax_spread"},
       "variables": [{"name": "x", "low": 0, "high": 1}, {"name": "y", "low": 0, "high": 1}]},
      "solution_model.noise"),

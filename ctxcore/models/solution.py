@@ -54,7 +54,7 @@ from ctxcore.models.kernels import DeepKernel, base_kernel, scaled
 from ctxcore.policy import FORMAT as POLICY_FORMAT
 from ctxcore.policy import kernel_values, mlp_features, scaled_distances
 from ctxcore.seeding import sobol, torch_seed
-from ctxcore.space import Box
+from ctxcore.space import Box, ContextDistribution
 
 #: Jitter added to predictive covariances before taking their log-determinant.
 LOGDET_JITTER = 1e-10
@@ -221,11 +221,13 @@ class SolutionModel(HyperparameterBacked):
 
     def __init__(self, contexts: Box, variables: Box, *, kernel: str = "matern32",
                  outputs: str = "icm", noise: str = "learned", dkl_steps: int = 300,
-                 dkl_lr: float = 0.01) -> None:
+                 dkl_lr: float = 0.01, distribution: ContextDistribution | None = None) -> None:
         if outputs in ("independent", "lmc") and kernel == "dkl":
             raise ValueError("a deep kernel is shared across outputs: use outputs='icm'")
         self.contexts = contexts
         self.variables = variables
+        #: the context distribution ``ipv`` integrates over (uniform when None)
+        self.distribution = distribution or ContextDistribution(contexts)
         self.kernel = kernel
         self.outputs = outputs
         self.noise = noise
@@ -264,7 +266,7 @@ class SolutionModel(HyperparameterBacked):
         for the pending contexts exactly. No refit."""
         other = SolutionModel(self.contexts, self.variables, kernel=self.kernel,
                               outputs=self.outputs, noise=self.noise, dkl_steps=self.dkl_steps,
-                              dkl_lr=self.dkl_lr)
+                              dkl_lr=self.dkl_lr, distribution=self.distribution)
         other.thetas, other.zs, other.zvars = list(self.thetas), list(self.zs), list(self.zvars)
         other.params = self.params
         if thetas:
@@ -348,11 +350,13 @@ class SolutionModel(HyperparameterBacked):
         return {"logdet": PosteriorLogDet, "trace": PosteriorTrace}[sampling](self.model)
 
     def ipv_acquisition(self, seed: int, n_points: int = IPV_MC_POINTS) -> PosteriorIPV:
-        """``ipv`` over the uniform context distribution, integrated on ``n_points`` scrambled
-        Sobol points drawn from ``seed`` (see :class:`PosteriorIPV`)."""
+        """``ipv`` over the context distribution, integrated on ``n_points`` scrambled Sobol
+        points drawn from ``seed`` and mapped through its inverse CDF (see
+        :class:`PosteriorIPV`)."""
         if self.q > 1 and self.outputs != "independent":
             raise ValueError(f"ipv needs independent outputs (not {self.outputs!r})")
-        mc = torch.tensor(sobol(self.contexts.dim, n_points, seed), dtype=DTYPE)
+        mc = torch.tensor(self.distribution.from_uniform(sobol(self.contexts.dim, n_points,
+                                                               seed)), dtype=DTYPE)
         return PosteriorIPV(self.model, mc)
 
     def next_context(self, sampling: str, seed: int, num_restarts: int = 10,
