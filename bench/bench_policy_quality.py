@@ -21,6 +21,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite large       # the 20 x 10 budget
     python bench/bench_policy_quality.py run --suite refit       # surrogate.refit_every: 3
     python bench/bench_policy_quality.py run --suite refit_lag   # surrogate.refit_lag: 1
+    python bench/bench_policy_quality.py run --suite lmc         # solution_model.outputs: lmc
     python bench/bench_policy_quality.py report
 """
 
@@ -81,6 +82,10 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # the paper's settings again, run beside lag1 by the same code (the stored "paper" rows
     # predate a change of the kernel's rounding, so they are not lag1's paired baseline)
     "paper_rerun": {},
+    # the LMC solution model (one coregionalized component per output), and "independent"
+    # run again by the same code as its paired baseline (like paper_rerun)
+    "lmc": {"solution_model": {"outputs": "lmc"}},
+    "independent_rerun": {"solution_model": {"outputs": "independent"}},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -109,6 +114,9 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
     "refit_lag": [(o, "10x8", c) for o in ("synthetic.nonsmooth_reference",
                                            "synthetic.discontinuous")
                   for c in ("paper_rerun", "lag1")],
+    # the LMC against independent outputs and the paper's ICM, all run by the same code
+    "lmc": [(o, "10x8", c) for o in ("synthetic.nonsmooth_reference", "synthetic.discontinuous")
+            for c in ("lmc", "independent_rerun")],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "independent", "qlognei")],
@@ -326,14 +334,17 @@ def cmd_report() -> None:
                     f"{_fmt_p(cn['p']) if other else ''} | "
                     f"{_ratio(cn) if other else ''} | {_wins(cn) if other else ''} | {_iqr(err)} | "
                     f"{_fmt_p(ce['p']) if other else ''} |")
-    # the default settings' context sampling (log-det on the ICM model) against random
-    lines += _paired_section(rows, "paper", "random", "log-det", "random",
-                             "Context sampling at 10x8 with the default settings: log-det "
-                             "against random")
-    # the refit lag against the paper's settings run by the same code (paper_rerun)
-    lines += _paired_section(rows, "lag1", "paper_rerun", "lag1", "paper_rerun",
-                             "Refits one step behind the data at 10x8: `lag1` against "
-                             "`paper_rerun` (the same code)")
+    # paired sections at 10x8: (config, against, label of each, title)
+    for config, against, a, b, title in (
+            ("paper", "random", "log-det", "random", "Context sampling at 10x8 with the default "
+             "settings (log-det on the ICM model): log-det against random"),
+            ("lag1", "paper_rerun", "lag1", "paper_rerun", "Refits one step behind the data at "
+             "10x8: `lag1` against `paper_rerun` (the same code)"),
+            ("lmc", "independent_rerun", "lmc", "independent", "The LMC solution model at "
+             "10x8: `lmc` against `independent_rerun` (the same code)"),
+            ("lmc", "paper_rerun", "lmc", "ICM", "The LMC solution model at 10x8: `lmc` against "
+             "`paper_rerun` (the ICM, the same code)")):
+        lines += _paired_section(rows, config, against, a, b, title)
     info = machine_info()
     lines += ["", f"Machine: {info.get('cpu', info['processor'])}, {info['cores']} cores "
               f"(shared; seconds per study are indicative only), torch {info.get('torch')}, "
