@@ -346,8 +346,10 @@ def cmd_report() -> None:
              "`paper_rerun` (the ICM, the same code)")):
         lines += _paired_section(rows, config, against, a, b, title)
     info = machine_info()
-    lines += ["", f"Machine: {info.get('cpu', info['processor'])}, {info['cores']} cores "
-              f"(shared; seconds per study are indicative only), torch {info.get('torch')}, "
+    cpu = info.get("cpu", info["processor"])
+    lines += ["", f"Report written on: {cpu}, {info['cores']} cores; "
+              "the studies ran over several sessions on 2-core shared machines, so seconds per "
+              f"study are indicative only; torch {info.get('torch')}, "
               f"botorch {info.get('botorch')}.", ""]
     REPORT.write_text("\n".join(lines))
     print(f"wrote {REPORT} ({len(rows)} studies)")
