@@ -65,7 +65,7 @@ def run_asynchronous(objective: str, config: str, seed: int) -> dict[str, Any]:
         now = ends.pop((req.outer, req.inner))
         d.tell(req, aggregate([f(req.z, req.theta, s) for s in req.seeds]))
     return pq.record(objective, "10x8", config, seed, d.policy, obj,
-                     time.perf_counter() - t0) | {"virtual_clock": now}
+                     time.perf_counter() - t0, spec) | {"virtual_clock": now}
 
 
 def run(seeds: list[int], configs: list[str]) -> None:

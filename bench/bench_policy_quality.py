@@ -34,9 +34,12 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ctxcore import StudySpec
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -150,15 +153,17 @@ def run_task(objective: str, budget: str, config: str, seed: int) -> dict[str, A
     t0 = time.perf_counter()
     result = run_study(spec)
     return record(objective, budget, config, seed, result.policy, obj,
-                  time.perf_counter() - t0)
+                  time.perf_counter() - t0, spec)
 
 
 def record(objective: str, budget: str, config: str, seed: int, policy: Any, obj: Any,
-           seconds: float) -> dict[str, Any]:
-    """One study's line of the record: its policy scored on the test contexts."""
+           seconds: float, spec: StudySpec) -> dict[str, Any]:
+    """One study's line of the record: its policy scored on the test contexts (drawn from the
+    spec's context distribution)."""
     from ctxcore import policy_error
 
-    err = policy_error(policy, obj, n_test=N_TEST, seed=TEST_SEED)
+    err = policy_error(policy, obj, n_test=N_TEST, seed=TEST_SEED,
+                       distribution=spec.context_distribution)
     return {"objective": objective, "budget": budget, "config": config, "seed": seed,
             "mean_error": err.mean_error, "max_error": err.max_error,
             "mean_regret": err.mean_regret,

@@ -9,7 +9,7 @@ import numpy as np
 
 from ctxcore.errors import ObjectiveError, SpecError
 from ctxcore.objectives.registry import ObjectiveHandle
-from ctxcore.space import Box
+from ctxcore.space import Box, ContextDistribution
 
 __all__ = ["KnownOptimumObjective", "PolicyLike", "PolicyError", "PolicyPrediction",
            "normalized_regret", "policy_error"]
@@ -117,7 +117,7 @@ def _to_numpy(x: Any) -> np.ndarray:
 
 def policy_error(
     policy: PolicyLike, objective: KnownOptimumObjective | ObjectiveHandle, n_test: int = 200,
-    seed: int = 0,
+    seed: int = 0, distribution: ContextDistribution | None = None,
 ) -> PolicyError:
     """Distance and regret of a policy's mean prediction against the true optimum.
 
@@ -130,9 +130,12 @@ def policy_error(
         An objective with ``optimum``, ``noiseless``, ``variables`` and ``contexts`` (the
         synthetic ones), or a handle from :func:`ctxcore.objectives.get` building one.
     n_test : int
-        Number of held-out contexts, drawn uniformly from ``objective.contexts``.
+        Number of held-out contexts, drawn from ``distribution``.
     seed : int
         Seed of ``numpy.random.default_rng`` for those contexts.
+    distribution : ContextDistribution, optional
+        Where the contexts occur (a study's ``StudySpec.context_distribution``, over the
+        objective's context box); uniform over ``objective.contexts`` when omitted.
 
     Returns
     -------
@@ -143,15 +146,22 @@ def policy_error(
     ObjectiveError
         If the objective has no known optimum (or no noise-free evaluation).
     SpecError
-        If ``n_test < 1`` or the policy's prediction has the wrong shape.
+        If ``n_test < 1``, the distribution is over another box than the objective's contexts,
+        or the policy's prediction has the wrong shape.
     """
     if int(n_test) < 1:
         raise SpecError(f"n_test must be >= 1, got {n_test}")
     n_test = int(n_test)
     obj = _resolve(objective)
     d_z = obj.variables.dim
-    rng = np.random.default_rng(seed)
-    thetas = obj.contexts.from_unit(rng.random((n_test, obj.contexts.dim)))  # (n, d_t)
+    if distribution is None:
+        distribution = ContextDistribution(obj.contexts)
+    elif (distribution.box.dim != obj.contexts.dim
+          or not np.allclose(distribution.box.bounds, obj.contexts.bounds, rtol=1e-12)):
+        raise SpecError(f"the context distribution is over the box {distribution.box}, the "
+                        f"objective's contexts are {obj.contexts}: build it from the study's "
+                        "spec of this objective (StudySpec.context_distribution)")
+    thetas = distribution.sample(np.random.default_rng(seed), n_test)  # (n, d_t)
 
     mu = _to_numpy(policy.predict(thetas).mean)
     if mu.ndim == 1 and d_z == 1 and mu.shape[0] == n_test:

@@ -306,6 +306,42 @@ def test_policy_error_of_shifted_policy_is_the_offset():
     assert res.mean_regret == pytest.approx(direct.mean(), rel=1e-10)
 
 
+def test_policy_error_draws_its_contexts_from_the_distribution():
+    """A policy exact where the first context's unit coordinate is below 0.4 and off by 0.2 box
+    widths above it: its mean error is 0.2 * P(u1 > 0.4), the truncated normal's tail written
+    with math.erf (not scipy's truncnorm, which ContextDistribution uses), against 0.2 * 0.6
+    under the uniform default."""
+    import math
+
+    from ctxcore.space import ContextDistribution
+
+    obj = Smooth(noise_sd=0.0)
+    box, w = obj.contexts, obj.variables.width
+
+    class Split:
+        def predict(self, theta):
+            u1 = box.to_unit(theta)[:, 0]
+            return _Pred(obj.optimum(theta) + np.outer(u1 > 0.4, [0.2 * w[0], 0.0, 0.0]))
+
+    m, s = 0.25, 0.1  # unit coordinates of the first context; the second is wide
+    dist = ContextDistribution(box, mean=box.low + np.array([m, 0.5]) * box.width,
+                               std=np.array([s, 0.3]) * box.width)
+
+    def cdf(x):
+        return 0.5 * (1.0 + math.erf((x - m) / (s * math.sqrt(2.0))))
+
+    p = (cdf(1.0) - cdf(0.4)) / (cdf(1.0) - cdf(0.0))  # 0.0668
+    n = 20_000
+    got = policy_error(Split(), obj, n_test=n, seed=3, distribution=dist).mean_error
+    assert abs(got - 0.2 * p) < 4 * 0.2 * math.sqrt(p * (1 - p) / n)  # 4 sd of the MC mean
+    uniform = policy_error(Split(), obj, n_test=n, seed=3).mean_error
+    assert abs(uniform - 0.2 * 0.6) < 4 * 0.2 * math.sqrt(0.24 / n)
+
+    other = ContextDistribution(type(box).from_bounds([(0.0, 1.0), (0.0, 1.0)]))
+    with pytest.raises(SpecError, match="context distribution is over the box"):
+        policy_error(Split(), obj, distribution=other)
+
+
 def test_policy_error_1d_mean_and_errors():
     obj = Quadratic1D()
 
