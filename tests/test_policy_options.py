@@ -302,12 +302,16 @@ def test_lmc_posterior_equals_its_closed_form_and_learns_two_lengthscales():
         np.testing.assert_allclose(pred.mean[i], y_mean + mean_std * y_std, atol=1e-9)
         np.testing.assert_allclose(pred.cov[i], sigma * np.outer(y_std, y_std), atol=1e-12)
     np.testing.assert_array_equal(policy.mean(Tt, clip=False), pred.mean)
-    # one component carries the fast output (θ_a short, θ_b long), the other the slow one (θ_a
-    # long, θ_b short): lengthscales an ICM's single shared kernel cannot have
+    # one component carries the fast output (θ_a short, θ_b long), the other the slow one, whose
+    # lengthscales are in the other order (θ_b shorter than θ_a; output 1 is linear in θ_b, so
+    # its θ_b lengthscale need not be short, only shorter): ARD orders an ICM's single shared
+    # kernel cannot have at once
     fast = int(np.argmax(Bc[:, 0, 0]))
     slow = 1 - fast
     assert Bc[slow, 1, 1] > Bc[fast, 1, 1]
-    assert ls[slow, 0] > 5 * ls[fast, 0] and ls[fast, 1] > 5 * ls[slow, 1]
+    assert 5 * ls[fast, 0] < ls[fast, 1]  # fast component: θ_a matters, θ_b does not
+    assert ls[slow, 1] < ls[slow, 0]  # slow component: the other order
+    assert ls[slow, 0] > 5 * ls[fast, 0]
     icm = SolutionModel(C2, V2, outputs="icm")
     for t, z in zip(T, Z, strict=True):
         icm.add(t, z)
