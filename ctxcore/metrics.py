@@ -156,6 +156,7 @@ def policy_error(
     d_z = obj.variables.dim
     if distribution is None:
         distribution = ContextDistribution(obj.contexts)
+    # the bounds, not Box.__eq__: a study may name the objective's contexts its own way
     elif (distribution.box.dim != obj.contexts.dim
           or not np.allclose(distribution.box.bounds, obj.contexts.bounds, rtol=1e-12)):
         raise SpecError(f"the context distribution is over the box {distribution.box}, the "

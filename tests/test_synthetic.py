@@ -313,7 +313,7 @@ def test_policy_error_draws_its_contexts_from_the_distribution():
     under the uniform default."""
     import math
 
-    from ctxcore.space import ContextDistribution
+    from ctxcore.space import Box, ContextDistribution
 
     obj = Smooth(noise_sd=0.0)
     box, w = obj.contexts, obj.variables.width
@@ -337,7 +337,7 @@ def test_policy_error_draws_its_contexts_from_the_distribution():
     uniform = policy_error(Split(), obj, n_test=n, seed=3).mean_error
     assert abs(uniform - 0.2 * 0.6) < 4 * 0.2 * math.sqrt(0.24 / n)
 
-    other = ContextDistribution(type(box).from_bounds([(0.0, 1.0), (0.0, 1.0)]))
+    other = ContextDistribution(Box.from_bounds([(0.0, 1.0), (0.0, 1.0)]))
     with pytest.raises(SpecError, match="context distribution is over the box"):
         policy_error(Split(), obj, distribution=other)
 
