@@ -328,6 +328,25 @@ def test_timing_histogram_quantiles() -> None:
     assert histogram_quantiles({}, (0.5,)) == [None]
 
 
+def test_a_run_limits_blas_to_one_thread_and_restores_it() -> None:
+    """Inside a run's ``_one_blas_thread`` every loaded BLAS has one thread, outside the counts
+    are back; the controller behind it is built once per process, not per run (~3 ms each)."""
+    from threadpoolctl import threadpool_info
+
+    from ctxcore.objectives.cav.table2 import controllers
+
+    def blas() -> list[int]:
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    before = blas()
+    assert before, "no BLAS library loaded: numpy should have one"
+    for _ in range(2):
+        with controllers._one_blas_thread():
+            assert blas() == [1] * len(before)
+        assert blas() == before
+    assert len(controllers._BLAS) == 1
+
+
 def test_csv_columns_follow_the_records_theta(tmp_path: Path) -> None:
     """``theta1..thetaK`` from the records (the paper's 2-D θ gives ``CSV_FIELDS``)."""
     from ctxcore.objectives.cav.table2 import csv_fields, write_csv

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from ctxcore.models.surrogate_mean import MeanArgmax
 from ctxcore.objectives.cav.params import CavParams
@@ -110,16 +111,19 @@ def _models(setup: Table2Setup) -> tuple[Policy, MeanArgmax | None]:
     return got
 
 
+_BLAS: list[ThreadpoolController] = []  # the process's one controller, built at its first run
+
+
 def _one_blas_thread() -> Any:
     """One BLAS thread for a run: its matrices are tiny, and OpenBLAS threads spinning on a busy
-    machine made the adaptive #2 argmax 30× slower (``threadpoolctl`` when installed)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - an optional helper
-        from contextlib import nullcontext
-
-        return nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+    machine made the adaptive #2 argmax 30× slower. The ``threadpoolctl`` controller is built
+    once per process (at its first run, once numpy, torch and CasADi are loaded): building one
+    scans the loaded shared libraries, ~3 ms, which was 7 % of an average Table II run when
+    ``threadpool_limits`` built one per run; ``limit`` on it only sets and restores the thread
+    counts (~0.02 ms)."""
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")
 
 
 def run_one(setup: Table2Setup, controller: Controller, scenario: Scenario
