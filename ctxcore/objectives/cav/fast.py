@@ -48,11 +48,11 @@ from ctxcore.config import settings
 
 KKT_TOL = 1e-6
 # The SQPs stop at primal/dual infeasibility 1e-7, ten times tighter than the KKT check their
-# answers must pass (KKT_TOL); 1e-9 cost an iteration more on many steps. Measured against
-# 1e-9 on 200 seeded runs (``python -m bench.bench_cav --baseline 54d17c4 --runs 200``, side
-# by side): MPC step median 0.249 vs 0.271 ms, run median 0.0264 vs 0.0297 s; 199 runs give
-# every metric within 1e-6 relative, the other one travel time 7e-4 relative; the same
-# IPOPT, fallback and safety counts.
+# answers must pass (KKT_TOL); 1e-9 spent time on digits that check does not need. Against 1e-9
+# on 200 seeded runs (``python -m bench.bench_cav --baseline 54d17c4 --runs 200``, side by
+# side): MPC step median 0.249 vs 0.271 ms, run median 0.0264 vs 0.0297 s; 199 runs give every
+# metric within 1e-6 relative, the other one travel time 7e-4 relative; the same IPOPT,
+# fallback and safety counts.
 SQP_OPTS: dict[str, Any] = {"tol_pr": 1e-7, "tol_du": 1e-7, "max_iter": 20,
                             "min_step_size": 1e-14}
 CFLAGS = ["-O2", "-fPIC", "-shared"]
