@@ -48,6 +48,38 @@ def test_lease_is_exclusive_until_expiry(store: Store) -> None:
     assert store.release_lease(sid, "c", 4)
 
 
+@pytest.mark.timeout(60)  # without the server's timeout the takeover below waits forever
+def test_a_holder_frozen_in_a_write_does_not_block_the_takeover(pg_url: str) -> None:  # noqa: F811
+    """A lease holder frozen inside a fenced write (the study row locked ``FOR UPDATE``, never
+    committed: a SIGSTOPped or cut-off orchestrator) on the service's engine, whose sessions
+    PostgreSQL ends after ``idle_in_transaction_timeout``: once that ends the frozen session,
+    another owner takes the expired lease, and the frozen holder's late commit fails."""
+    from sqlalchemy.exc import DBAPIError
+
+    from services.api.db import Database
+
+    upgrade(pg_url)
+    frozen_db = Database(pg_url, idle_in_transaction_timeout=1.5)
+    other_db = Database(pg_url)
+    try:
+        a, b = Store(frozen_db), Store(other_db)
+        sid = a.create_study("s", TINY_SPEC).id
+        epoch = a.acquire_lease(sid, "a", ttl=0.5)
+        frozen = frozen_db._sessions()
+        assert Store._lock_study(frozen, sid, "a", epoch)  # then it stops: no statement more
+        with other_db.session() as s, pytest.raises(DBAPIError):  # the row is locked now
+            s.scalar(select(StudyRow.id).where(StudyRow.id == sid).with_for_update(nowait=True))
+        time.sleep(0.7)  # the lease has expired; the frozen session still holds the row
+        assert b.acquire_lease(sid, "b", ttl=30) == epoch + 1  # waits for the server to end it
+        assert b.get_study(sid).lease_owner == "b"
+        with pytest.raises(DBAPIError):
+            frozen.execute(select(StudyRow.id))
+        frozen.close()
+    finally:
+        frozen_db.dispose()
+        other_db.dispose()
+
+
 def test_lease_expiry_uses_the_database_clock(store: Store, monkeypatch) -> None:
     """A host whose clock runs an hour ahead (or behind) neither steals nor loses a lease: no
     lease decision reads the host's clock."""

@@ -24,13 +24,26 @@ from sqlalchemy.orm import Session, sessionmaker
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys."""
+def make_engine(url: str, idle_in_transaction_timeout: float | None = None) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys.
+
+    ``idle_in_transaction_timeout`` (seconds, PostgreSQL only): the server ends a session of
+    this engine that sits inside a transaction without a statement for that long, which
+    releases its row locks. A process frozen or cut off inside a write transaction (SIGSTOP, a
+    paused VM, a partition) otherwise keeps the study row it locked (``Store._lock_study``)
+    until its connection is torn down, and every other orchestrator's lease takeover waits on
+    that lock, however long ago the lease expired. The service sets it to the lease TTL
+    (:func:`services.api.main.start_runtime`): a holder that cannot reach its next statement
+    within a lease has lost the lease anyway, and its late commit fails."""
     kwargs: dict[str, Any] = {"future": True}
     if url.startswith("sqlite"):
         kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
     else:
         kwargs.update(pool_pre_ping=True, pool_size=10, max_overflow=20)
+        if idle_in_transaction_timeout is not None:
+            ms = max(1, round(1000 * idle_in_transaction_timeout))
+            kwargs["connect_args"] = {
+                "options": f"-c idle_in_transaction_session_timeout={ms}"}
     engine = create_engine(url, **kwargs)
     if url.startswith("sqlite"):
         event.listen(engine, "connect", _sqlite_pragmas)
@@ -59,9 +72,9 @@ def _sqlite_begin(conn: Any) -> None:
 class Database:
     """An engine and its session factory, with the one transaction idiom."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, idle_in_transaction_timeout: float | None = None) -> None:
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, idle_in_transaction_timeout)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     @contextmanager

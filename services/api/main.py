@@ -62,7 +62,7 @@ def start_runtime(settings: Settings, *, migrate: bool = True, resume: bool | No
     torch.set_default_dtype(torch.float64)
     if migrate:
         upgrade(settings.database_url)
-    db = Database(settings.database_url)
+    db = Database(settings.database_url, idle_in_transaction_timeout=settings.lease_ttl)
     store = Store(db)
     executor = build_executor(settings)
     orchestrator = Orchestrator(store, executor, lease_ttl=settings.lease_ttl,
