@@ -59,7 +59,7 @@ def test_a_holder_frozen_in_a_write_does_not_block_the_takeover(pg_url: str) -> 
     from services.api.db import Database
 
     upgrade(pg_url)
-    frozen_db = Database(pg_url, idle_in_transaction_timeout=1.5)
+    frozen_db = Database(pg_url, idle_in_transaction_timeout=3.0)
     other_db = Database(pg_url)
     try:
         a, b = Store(frozen_db), Store(other_db)
