@@ -344,7 +344,7 @@ def test_a_run_limits_blas_to_one_thread_and_restores_it() -> None:
         with controllers._one_blas_thread():
             assert blas() == [1] * len(before)
         assert blas() == before
-    assert len(controllers._BLAS) == 1
+    assert controllers._blas_controller.cache_info().misses == 1
 
 
 def test_csv_columns_follow_the_records_theta(tmp_path: Path) -> None:

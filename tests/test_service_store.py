@@ -21,8 +21,9 @@ from service_fixtures import (  # noqa: F401
     store_fixture,
 )
 from sqlalchemy import create_engine, inspect, select
+from sqlalchemy.exc import DBAPIError
 
-from services.api.db import downgrade, upgrade
+from services.api.db import Database, downgrade, upgrade
 from services.api.models import StudyRow
 from services.api.store import Store
 
@@ -54,10 +55,6 @@ def test_a_holder_frozen_in_a_write_does_not_block_the_takeover(pg_url: str) -> 
     committed: a SIGSTOPped or cut-off orchestrator) on the service's engine, whose sessions
     PostgreSQL ends after ``idle_in_transaction_timeout``: once that ends the frozen session,
     another owner takes the expired lease, and the frozen holder's late commit fails."""
-    from sqlalchemy.exc import DBAPIError
-
-    from services.api.db import Database
-
     upgrade(pg_url)
     frozen_db = Database(pg_url, idle_in_transaction_timeout=3.0)
     other_db = Database(pg_url)

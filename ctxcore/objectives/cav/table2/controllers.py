@@ -7,6 +7,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -111,7 +112,10 @@ def _models(setup: Table2Setup) -> tuple[Policy, MeanArgmax | None]:
     return got
 
 
-_BLAS: list[ThreadpoolController] = []  # the process's one controller, built at its first run
+@cache
+def _blas_controller() -> ThreadpoolController:
+    """The process's one ``threadpoolctl`` controller, built at its first run."""
+    return ThreadpoolController()
 
 
 def _one_blas_thread() -> Any:
@@ -121,9 +125,7 @@ def _one_blas_thread() -> Any:
     scans the loaded shared libraries, ~3 ms, which was 7 % of an average Table II run when
     ``threadpool_limits`` built one per run; ``limit`` on it only sets and restores the thread
     counts (~0.02 ms)."""
-    if not _BLAS:
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=1, user_api="blas")
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 def run_one(setup: Table2Setup, controller: Controller, scenario: Scenario
