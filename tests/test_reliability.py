@@ -258,25 +258,41 @@ def test_a_worker_stopped_gracefully_unregisters_at_once(broker: str, process_gr
 #: A consumer of the broker's queue exactly as a worker's (kombu, acknowledged late): it takes
 #: one task message, says so, and holds it without recording its node, as a host that died in
 #: that moment.
-TAKER = """
+#: Two moments a worker host can die in after taking a task's message from Redis, before it
+#: records the task's node: ``unacked``, a kombu consumer that holds the message (kombu wrote it
+#: to its ``unacked`` hash); ``popped``, the message taken off the queue by the ``BRPOP`` kombu
+#: consumes with, before kombu wrote it anywhere (the message is then in no key of Redis).
+TAKERS = {
+    "unacked": """
 import sys, time
 from kombu import Connection
 with Connection(sys.argv[1]) as conn:
     msg = conn.SimpleQueue("celery", no_ack=False).get(timeout=60)
     print(msg.headers["id"], flush=True)
     time.sleep(600)
-"""
+""",
+    "popped": """
+import json, sys, time
+import redis
+_, raw = redis.Redis.from_url(sys.argv[1]).brpop(["celery"], timeout=60)
+print(json.loads(raw)["headers"]["id"], flush=True)
+time.sleep(600)
+""",
+}
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("taken", list(TAKERS))
 def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
-        broker: str, process_group, tmp_path: Path) -> None:  # noqa: F811
+        taken: str, broker: str, process_group, tmp_path: Path) -> None:  # noqa: F811
     """A worker host can die after taking a task's message from Redis and before recording its
-    node, and so unseen by its heartbeat (it happened in CI: the study waited for the 6 h
-    visibility timeout). A consumer takes batch ``a`` and its process group is SIGKILLed; batch
-    ``b`` then waits in the queue with no worker. ``a`` is failed as lost (``WorkerLost``, not
-    before ``HEARTBEAT_TTL``) and resubmitted, ``b`` is never failed however long it waits; a
-    worker started then runs both, each stored once with the values of an undisturbed run."""
+    node, and so unseen by its heartbeat (it happened in CI, both ways of ``TAKERS``: the
+    study waited for the 6 h visibility timeout, or with every worker idle for ever). A
+    consumer takes batch ``a`` and its process group is SIGKILLed; batch ``b`` then waits in
+    the queue with no worker. ``a`` is failed as lost (``WorkerLost``, not before
+    ``HEARTBEAT_TTL``) and resubmitted, ``b`` is never failed however long it waits (past the
+    read of the queue that finds ``a`` gone); a worker started then runs both, each stored
+    once with the values of an undisturbed run."""
     import threading
 
     from kombu.transport.redis import Channel
@@ -292,7 +308,7 @@ def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
     batches = {"a": Batch.repeat(objective, (0.3,), (1.0,), [1, 2]),
                "b": Batch.repeat(objective, (-0.2,), (0.5,), [1, 2])}
     taker_log = tmp_path / "taker.log"
-    taker = start_process([sys.executable, "-c", TAKER, broker], ENV, taker_log)
+    taker = start_process([sys.executable, "-c", TAKERS[taken], broker], ENV, taker_log)
     process_group.append(taker)
     times: dict[str, float] = {}
 
@@ -323,12 +339,14 @@ def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     try:
-        wait_for(lambda: "failed a" in times or errors, 60, "batch a to be failed as lost")
+        wait_for(lambda: "failed a" in times or errors, 90, "batch a to be failed as lost")
         assert not errors, errors
         # b has waited in the queue as long as a was held: give it one more full window
-        time.sleep(max(0.0, times["killed"] + HEARTBEAT_TTL + 6 - time.monotonic()))
+        time.sleep(max(0.0, times["killed"] + 2 * HEARTBEAT_TTL + 6 - time.monotonic()))
         assert [(k, n) for k, n, _ in sink.failures] == [("a", 1)]
-        assert "stopped before recording it" in sink.failures[0][2]
+        where = "in" if taken == "unacked" else "out of"
+        assert (f"stopped before recording it ({where} the broker's unacknowledged messages"
+                in sink.failures[0][2]), sink.failures
         assert sink.outcomes == {}
         process_group.append(start_worker(broker, tmp_path / "worker.log"))
         thread.join(60)
@@ -336,7 +354,7 @@ def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
     finally:
         executor.close()
     delay = times["failed a"] - times["killed"]
-    print(f"batch a failed as lost {delay:.1f} s after its consumer was killed")  # for the docs
+    print(f"{taken}: batch a failed as lost {delay:.1f} s after its consumer was killed")  # docs
     assert HEARTBEAT_TTL <= delay < 60
     assert sink.attempts == {"a": 2, "b": 1}
     assert [(k, n) for k, n, _ in sink.failures] == [("a", 1)]

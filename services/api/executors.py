@@ -102,10 +102,12 @@ class CeleryExecutor(Executor):
         if not isinstance(self.backend, RedisBackend):
             raise ValueError(f"the result backend must be Redis (CTX_RESULT_BACKEND=redis://...), "
                              f"got {type(self.backend).__name__}")
-        #: The broker's Redis client (``None`` for another transport), and when each pending
-        #: task was first seen fetched by a worker with no node record (``_check_liveness``).
+        #: The broker's Redis client (``None`` for another transport), and since when each
+        #: pending task with no node record has been known out of the broker's queue, or not
+        #: known in ``unacked`` (:meth:`_taken_unrecorded`).
         self._broker = _redis_broker(broker_url, backend_url, self.backend)
-        self._unrecorded: dict[str, float] = {}
+        self._out_since: dict[str, float] = {}
+        self._unseen_since: dict[str, float] = {}
         self._live: int | None = None  # live worker processes (capacity), None: not counted
         self._counted_at = -math.inf
         self.parallelism = parallelism
@@ -311,16 +313,15 @@ class CeleryExecutor(Executor):
         within about ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds):
 
         * those whose worker node (``services/keys.py``) stopped its heartbeat;
-        * those a worker fetched from a Redis broker and never recorded: the host died in the
-          moment between taking the message and recording its node. Such a task sits in the
-          broker's unacknowledged messages (kombu's ``unacked`` hash) with no node record; a
-          live worker records it within milliseconds, so one seen so for ``HEARTBEAT_TTL``
-          seconds is lost. Without this it waited for the visibility timeout (6 h).
+        * those a worker took from a Redis broker and never recorded: the host died in the
+          moment between taking the message and recording its node (:meth:`_taken_unrecorded`).
+          Without this such a task waited for the visibility timeout (6 h), or for ever.
         """
         with self._lock:
             ids = list(self._pending)
         if not ids:
-            self._unrecorded.clear()
+            self._out_since.clear()
+            self._unseen_since.clear()
             return
         client = self.backend.client
         nodes = {t: n.decode() for t, n in zip(ids, client.mget([node_key(t) for t in ids]),
@@ -332,9 +333,7 @@ class CeleryExecutor(Executor):
                                        strict=True) if a is not None}
             lost = [(t, f"worker {n} stopped its heartbeat (lost for more than "
                         f"{HEARTBEAT_TTL} s)") for t, n in nodes.items() if n not in alive]
-        lost += [(t, f"a worker fetched it from the broker and stopped before recording it "
-                     f"(unrecorded for {HEARTBEAT_TTL} s)")
-                 for t in self._fetched_unrecorded([t for t in ids if t not in nodes])]
+        lost += self._taken_unrecorded([t for t in ids if t not in nodes])
         for task_id, reason in lost:
             with self._lock:
                 fut = self._pending.pop(task_id, None)
@@ -343,24 +342,66 @@ class CeleryExecutor(Executor):
                 log.warning("task %s lost: %s", task_id, reason)
                 fut.set_exception(WorkerLost(reason))
 
-    def _fetched_unrecorded(self, ids: list[str]) -> list[str]:
-        """Of ``ids`` (pending, no node record), those seen in the broker's unacknowledged
-        messages, with no node record, for ``HEARTBEAT_TTL`` seconds (timed on this client's
-        clock: worker clocks may differ). A broker that is not Redis has no such state (AMQP
-        requeues a dead consumer's messages itself)."""
+    def _taken_unrecorded(self, ids: list[str]) -> list[tuple[str, str]]:
+        """Of ``ids`` (pending, no node record), those a worker host took from a Redis broker
+        and died with before recording them, with the reason. Times are this client's clock
+        (worker clocks may differ). Two moments of that death leave two states:
+
+        * the message is in the broker's unacknowledged messages (kombu's ``unacked`` hash):
+          kombu put it there after taking it;
+        * the message is nowhere: kombu's ``BRPOP`` had taken it off the queue and the host died
+          before kombu wrote it to ``unacked`` (or Redis sent it to a consumer already dead).
+          Seen in CI: the study waited with every worker idle.
+
+        A live worker records a task within milliseconds of taking it, so a task out of the
+        queue with no node record for ``HEARTBEAT_TTL`` seconds is lost. Out of the queue is
+        known at once for one in ``unacked``; for the others the queue is read (``LRANGE``,
+        every priority's list) only once such a task has gone ``HEARTBEAT_TTL`` seconds
+        unrecorded and out of ``unacked``, and one found queued waits that long again: a
+        backlog costs one read of the queue per ``HEARTBEAT_TTL``, not one per check. A broker
+        that is not Redis has no such states (AMQP requeues a dead consumer's messages itself).
+        """
         if self._broker is None or not ids:
-            self._unrecorded.clear()
+            self._out_since.clear()
+            self._unseen_since.clear()
             return []
+        now = time.monotonic()
         try:
             fetched = _task_ids(self._broker.hvals(UNACKED_KEY))
+            out = {t: self._out_since.get(t, now) for t in ids
+                   if t in fetched or t in self._out_since}
+            unseen = {t: self._unseen_since.get(t, now) for t in ids if t not in out}
+            due = [t for t, since in unseen.items() if now - since >= HEARTBEAT_TTL]
+            if due:
+                queued = self._queued_ids()
+                for t in due:
+                    if t in queued:
+                        unseen[t] = now
+                    else:  # gone from the queue by now: from here it must stay unrecorded
+                        out[t] = now
+                        del unseen[t]
         except Exception as exc:  # noqa: BLE001 - the broker's outage is the runner's business
             if not _is_connection_error(exc):
                 raise
             log.warning("broker unreachable for the liveness check: %s", exc)
             return []
-        now = time.monotonic()
-        self._unrecorded = {t: self._unrecorded.get(t, now) for t in ids if t in fetched}
-        return [t for t, since in self._unrecorded.items() if now - since >= HEARTBEAT_TTL]
+        self._out_since, self._unseen_since = out, unseen
+        return [(t, f"a worker took it from the broker and stopped before recording it "
+                    f"({'in' if t in fetched else 'out of'} the broker's unacknowledged "
+                    f"messages, unrecorded for {HEARTBEAT_TTL} s)")
+                for t, since in out.items() if now - since >= HEARTBEAT_TTL]
+
+    def _queued_ids(self) -> set[str]:
+        """The task ids of every message waiting in this client's queue on a Redis broker
+        (kombu keeps one list per priority step: the queue's name, then ``name␆␖N``)."""
+        from kombu.transport.redis import Channel
+
+        queue = self.app.conf.task_default_queue
+        keys = [queue] + [f"{queue}{Channel.sep}{p}" for p in Channel.priority_steps if p]
+        pipe = self._broker.pipeline(transaction=False)
+        for key in keys:
+            pipe.lrange(key, 0, -1)
+        return _task_ids([raw for chunk in pipe.execute() for raw in chunk], unacked=False)
 
     def _fail_lost(self, ids: set[str]) -> None:
         with self._lock:
@@ -416,12 +457,15 @@ def _redis_broker(broker_url: str, backend_url: str | None, backend: Any) -> Any
     return redis.Redis.from_url(broker_url, socket_timeout=5, socket_connect_timeout=5)
 
 
-def _task_ids(messages: list[bytes]) -> set[str]:
-    """The Celery task ids of raw kombu messages (protocol 2: the id is a header)."""
+def _task_ids(messages: list[bytes], unacked: bool = True) -> set[str]:
+    """The Celery task ids of raw kombu messages (protocol 2: the id is a header): values of
+    the ``unacked`` hash (``[message, exchange, routing key]``), or with ``unacked=False`` a
+    queue's entries (the message alone)."""
     ids = set()
     for raw in messages:
         try:
-            ids.add(json.loads(raw)[0]["headers"]["id"])
+            message = json.loads(raw)
+            ids.add((message[0] if unacked else message)["headers"]["id"])
         except (ValueError, KeyError, IndexError, TypeError):
             continue  # not a Celery task message
     return ids
