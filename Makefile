@@ -2,7 +2,10 @@
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
-PYTEST_ARGS ?= --durations=25
+# two pytest-xdist workers: much of the suite waits on subprocesses (Celery workers, ctx serve,
+# timeouts of the fault tests), so two files at a time fill the 2 cores of the CI machine
+PYTEST_WORKERS ?= 2
+PYTEST_ARGS ?= --durations=25 -n $(PYTEST_WORKERS)
 
 .PHONY: install browser demo demo-synthetic test lint bench clean screenshots
 

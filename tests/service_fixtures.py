@@ -23,7 +23,25 @@ from bench.common import stop  # the benches' process-group stop: SIGTERM, SIGKI
 
 PG_HOST, PG_PORT = "127.0.0.1", 5432
 REDIS_HOST, REDIS_PORT = "127.0.0.1", 6379
-REDIS_DB = 13  # dedicated to these tests; flushed by the fixture
+#: The Redis databases of the tests that share :func:`redis_broker`, one per pytest-xdist
+#: worker (``make test`` runs ``-n 2 --dist loadfile``): each is flushed by the fixture, so two
+#: workers must never share one. ``tests/test_reliability.py`` (9) and
+#: ``tests/test_worker_allowlist.py`` (6) have their own, which ``--dist loadfile`` keeps on one
+#: worker; the benchmarks use 11 and 12.
+SHARED_REDIS_DBS = (13, 14, 15)
+
+
+def _worker_redis_db() -> int:
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")  # gwN under xdist, unset without it
+    index = int(worker.removeprefix("gw") or 0)
+    if index >= len(SHARED_REDIS_DBS):
+        raise RuntimeError(f"pytest-xdist worker {worker}: the tests have Redis databases for "
+                           f"{len(SHARED_REDIS_DBS)} workers only; run with -n "
+                           f"{len(SHARED_REDIS_DBS)} or fewer")
+    return SHARED_REDIS_DBS[index]
+
+
+REDIS_DB = _worker_redis_db()  # flushed by the fixture
 BROKER_URL = f"redis://{REDIS_HOST}:{REDIS_PORT}/{REDIS_DB}"
 ROOT = Path(__file__).resolve().parent.parent
 CTX = str(Path(sys.executable).with_name("ctx"))
