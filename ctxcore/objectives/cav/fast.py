@@ -285,6 +285,13 @@ def nonconvex_step(nlp: dict[str, Any], horizon: int, dt: float) -> Any:
     many, but its hot start carries state from one call to the next, which breaks determinism
     per seed; IPOPT warm: ~2 ms). ``ipqp`` cannot be generated as C, so this one runs
     uncompiled (~0.8 ms; call it inside :func:`quiet_stderr`).
+
+    Measured, rejected (2026-12-20, the steps of 30 Table II scenarios × 6 controllers, where
+    this SQP ran 415 times at 1.8–4.3 ms a try, 19 % of the wall time): a compiled ``daqp`` SQP
+    with ``sqpmethod``'s ``convexify_strategy`` tried before this one (``eigen-clip`` and
+    ``eigen-reflect`` 1.0–1.8 ms a try, converging linearly; ``regularize`` solved none), and
+    this SQP with its functions JIT-compiled (``jit`` with the shell compiler: 12 % faster
+    tries, ~2 % of a run, for a compiler run in every process).
     """
     return checked_step(build_sqp(nlp, "cav_mpc_nonconvex", "ipqp", max_iter=NONCONVEX_SQP_ITER),
                         nlp, horizon, dt, "cav_mpc_nonconvex_step")
