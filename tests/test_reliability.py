@@ -255,13 +255,11 @@ def test_a_worker_stopped_gracefully_unregisters_at_once(broker: str, process_gr
 
 
 # -- 1c. a worker host lost between taking a task and recording it ------------------------
-#: A consumer of the broker's queue exactly as a worker's (kombu, acknowledged late): it takes
-#: one task message, says so, and holds it without recording its node, as a host that died in
-#: that moment.
 #: Two moments a worker host can die in after taking a task's message from Redis, before it
-#: records the task's node: ``unacked``, a kombu consumer that holds the message (kombu wrote it
-#: to its ``unacked`` hash); ``popped``, the message taken off the queue by the ``BRPOP`` kombu
-#: consumes with, before kombu wrote it anywhere (the message is then in no key of Redis).
+#: records the task's node. Each taker takes one task message, says so, and holds it without
+#: recording its node: ``unacked``, a kombu consumer exactly as a worker's (acknowledged late;
+#: kombu wrote the message to its ``unacked`` hash); ``popped``, the ``BRPOP`` kombu consumes
+#: with, before kombu wrote the message anywhere (it is then in no key of Redis).
 TAKERS = {
     "unacked": """
 import sys, time
@@ -286,8 +284,9 @@ time.sleep(600)
 def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
         taken: str, broker: str, process_group, tmp_path: Path) -> None:  # noqa: F811
     """A worker host can die after taking a task's message from Redis and before recording its
-    node, and so unseen by its heartbeat (it happened in CI, both ways of ``TAKERS``: the
-    study waited for the 6 h visibility timeout, or with every worker idle for ever). A
+    node, and so unseen by its heartbeat (``unacked`` happened in CI: the study waited for the
+    6 h visibility timeout; ``popped`` in a ``make test`` run: it waited with every worker idle,
+    for ever). A
     consumer takes batch ``a`` and its process group is SIGKILLed; batch ``b`` then waits in
     the queue with no worker. ``a`` is failed as lost (``WorkerLost``, not before
     ``HEARTBEAT_TTL``) and resubmitted, ``b`` is never failed however long it waits (past the

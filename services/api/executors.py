@@ -351,7 +351,7 @@ class CeleryExecutor(Executor):
           kombu put it there after taking it;
         * the message is nowhere: kombu's ``BRPOP`` had taken it off the queue and the host died
           before kombu wrote it to ``unacked`` (or Redis sent it to a consumer already dead).
-          Seen in CI: the study waited with every worker idle.
+          Seen in a ``make test`` run: the study waited with every worker idle.
 
         A live worker records a task within milliseconds of taking it, so a task out of the
         queue with no node record for ``HEARTBEAT_TTL`` seconds is lost. Out of the queue is
