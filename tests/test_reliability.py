@@ -361,6 +361,79 @@ def test_task_taken_by_a_host_lost_before_recording_it_is_resubmitted(
         assert sink.outcomes[key].runs == run_batch(batch).runs
 
 
+def test_the_taken_task_check_reads_the_queue_once_a_ttl_and_fails_only_what_stays_out(
+        broker: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CeleryExecutor._taken_unrecorded`` on the real broker, its clock stepped by the test
+    (checks every ``LIVENESS_CHECK`` seconds, as the waiter makes them): three tasks wait in
+    the queue for a minute and are never failed, with one read of the queue per
+    ``HEARTBEAT_TTL``; a fourth is taken off the queue (as a dying host's ``BRPOP``) and put
+    back before its second read (as a publish that reached the broker late): not failed; taken
+    off again for good: failed after two reads ``HEARTBEAT_TTL`` apart, not before."""
+    import types
+
+    import redis
+
+    from services.api import executors
+    from services.api.executors import LIVENESS_CHECK, TASK_NAME, CeleryExecutor
+    from services.keys import HEARTBEAT_TTL
+
+    now = [1000.0]
+    monkeypatch.setattr(executors, "time", types.SimpleNamespace(monotonic=lambda: now[0]))
+    client = redis.Redis.from_url(broker)
+    client.delete("celery")
+    executor = CeleryExecutor(broker)  # no submit: no waiter thread, the test makes the checks
+    reads = [0]
+    queued_ids = executor._queued_ids
+
+    def counted() -> set[str]:
+        reads[0] += 1
+        return queued_ids()
+
+    monkeypatch.setattr(executor, "_queued_ids", counted)
+    waiting = [str(uuid.uuid4()) for _ in range(3)]
+    taken = str(uuid.uuid4())
+    try:
+        for tid in [*waiting, taken]:  # published, never consumed: no worker runs
+            executor.app.send_task(TASK_NAME, args=["x", {}, []], task_id=tid)
+
+        def raw_of(tid: str) -> bytes:
+            return next(r for r in client.lrange("celery", 0, -1)
+                        if json.loads(r)["headers"]["id"] == tid)
+
+        pending = [*waiting, taken]
+
+        def check() -> list[str]:
+            lost = [t for t, _ in executor._taken_unrecorded(list(pending))]
+            for t in lost:  # as _check_liveness: a failed task is no longer pending
+                pending.remove(t)
+            now[0] += LIVENESS_CHECK
+            return lost
+
+        raw = raw_of(taken)
+        client.lrem("celery", 1, raw)  # taken off the queue
+        log = [check() for _ in range(4)]  # 0, 5, 10, 15 s: due at 15 s, read, out
+        assert log == [[]] * 4 and reads[0] == 1
+        client.lpush("celery", raw)  # back in the queue before the read that would confirm
+        log = [check() for _ in range(3)]  # 20, 25, 30 s: the confirming read finds it
+        assert log == [[]] * 3 and reads[0] == 2
+        client.lrem("celery", 1, raw)  # taken for good
+        lost_at = None
+        for step in range(12):  # 35 .. 90 s
+            got = check()
+            assert set(got) <= {taken}, got  # the waiting ones are never failed
+            if got:
+                lost_at = step
+        assert lost_at is not None
+        # gone since the read at 30 s: out from the read at 45 s, failed at the read at 60 s
+        t_lost = 35 + LIVENESS_CHECK * lost_at
+        assert t_lost == 45 + HEARTBEAT_TTL, t_lost
+        # one read per HEARTBEAT_TTL with the backlog: at 15, 30, 45, 60, 75 and 90 s
+        assert reads[0] == 90 // HEARTBEAT_TTL, reads[0]
+    finally:
+        executor.close()
+        client.delete("celery")
+
+
 # -- 2. the API process dies mid-study ---------------------------------------------------------
 @pytest.mark.timeout(180)
 def test_killed_api_process_resumes_from_sql(pg_url: str, process_group,  # noqa: F811

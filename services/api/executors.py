@@ -356,10 +356,11 @@ class CeleryExecutor(Executor):
         A live worker records a task within milliseconds of taking it, so a task out of the
         queue with no node record for ``HEARTBEAT_TTL`` seconds is lost. Out of the queue is
         known at once for one in ``unacked``; for the others the queue is read (``LRANGE``,
-        every priority's list) only once such a task has gone ``HEARTBEAT_TTL`` seconds
-        unrecorded and out of ``unacked``, and one found queued waits that long again: a
-        backlog costs one read of the queue per ``HEARTBEAT_TTL``, not one per check. A broker
-        that is not Redis has no such states (AMQP requeues a dead consumer's messages itself).
+        every priority's list) once such a task has gone ``HEARTBEAT_TTL`` seconds unrecorded
+        and out of ``unacked``, and again ``HEARTBEAT_TTL`` later before one not found there
+        is failed; every task found queued waits that long again, so a backlog costs one read
+        of the queue per ``HEARTBEAT_TTL``, not one per check. A broker that is not Redis has
+        no such states (AMQP requeues a dead consumer's messages itself).
         """
         if self._broker is None or not ids:
             self._out_since.clear()
@@ -372,14 +373,23 @@ class CeleryExecutor(Executor):
                    if t in fetched or t in self._out_since}
             unseen = {t: self._unseen_since.get(t, now) for t in ids if t not in out}
             due = [t for t, since in unseen.items() if now - since >= HEARTBEAT_TTL]
-            if due:
+            # out of the queue by a read, and as long again unrecorded: read again to be sure
+            # (a publish that reached the broker late is waiting after all)
+            expiring = [t for t, since in out.items()
+                        if t not in fetched and now - since >= HEARTBEAT_TTL]
+            if due or expiring:
                 queued = self._queued_ids()
-                for t in due:
+                for t in unseen:  # every waiting task's clock restarts: one read per TTL
                     if t in queued:
                         unseen[t] = now
-                    else:  # gone from the queue by now: from here it must stay unrecorded
+                for t in due:
+                    if t not in queued:  # from here it must stay out and unrecorded a TTL
                         out[t] = now
                         del unseen[t]
+                for t in expiring:
+                    if t in queued:
+                        del out[t]
+                        unseen[t] = now
         except Exception as exc:  # noqa: BLE001 - the broker's outage is the runner's business
             if not _is_connection_error(exc):
                 raise
