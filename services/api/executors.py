@@ -309,13 +309,15 @@ class CeleryExecutor(Executor):
                 self._handle(task_id, data, pubsub)
 
     def _check_liveness(self) -> None:
-        """Fail the pending tasks lost with their worker host (a :class:`WorkerLost`, found
-        within about ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds):
+        """Fail the pending tasks lost with their worker host (a :class:`WorkerLost`):
 
-        * those whose worker node (``services/keys.py``) stopped its heartbeat;
+        * those whose worker node (``services/keys.py``) stopped its heartbeat, found within
+          about ``HEARTBEAT_TTL + LIVENESS_CHECK`` seconds;
         * those a worker took from a Redis broker and never recorded: the host died in the
-          moment between taking the message and recording its node (:meth:`_taken_unrecorded`).
-          Without this such a task waited for the visibility timeout (6 h), or for ever.
+          moment between taking the message and recording its node (:meth:`_taken_unrecorded`;
+          found as fast when the message is in ``unacked``, within about twice that when it is
+          in no key). Without this such a task waited for the visibility timeout (6 h), or for
+          ever.
         """
         with self._lock:
             ids = list(self._pending)
