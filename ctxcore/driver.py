@@ -287,6 +287,10 @@ class StudyDriver:
             self._thetas: dict[int, np.ndarray] = {}  # running inner loops' contexts
             self._counts: dict[int, int] = {}  # told values applied per running inner loop
             self._restored: dict[int, Solution] | None = None
+            #: restore from a checkpoint: the told requests of the partly told batch, taken
+            #: as stored instead of chosen again (another machine's rounding, or another
+            #: library version, may choose a slightly different point)
+            self._adopt: dict[tuple[int, int], Request] = {}
         #: ``parallel.mode: asynchronous``: requests in flight instead of batches (below)
         self.asynchronous = spec.parallel.asynchronous
         if self.asynchronous:
@@ -466,15 +470,33 @@ class StudyDriver:
         (all contexts share GP_o)."""
         for j in sorted({j for j, k in pairs if k == 0}):
             running = [self._thetas[i] for i in sorted(self._thetas)]
-            self._thetas[j] = self._batch_context(j, running)
+            stored = [r for r in self._adopt.values() if r.outer == j]
+            self._thetas[j] = np.array(stored[0].theta) if stored else \
+                self._batch_context(j, running)
             self._counts[j] = 0
         pending: list[Request] = []
         sobol_i = self._sobol_used
         for j, k in pairs:
-            req = self._request_at(j, k, pending, sobol_i)
+            req = self._adopted(j, k) or self._request_at(j, k, pending, sobol_i)
             sobol_i += req.kind == "sobol"
             pending.append(req)
             yield req
+
+    def _adopted(self, j: int, k: int) -> Request | None:
+        """The stored told request at ``(j, k)`` being restored (``_adopt``), checked against
+        what the spec alone sets: its context's θ and its seeds."""
+        req = self._adopt.get((j, k))
+        if req is None:
+            return None
+        seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
+                      for r in range(self.spec.objective.simulations)) \
+            if req.kind == "confirm" else self._seeds(j, k)
+        if req.seeds != seeds or not np.allclose(req.theta, self._thetas[j], atol=1e-9):
+            raise StudyStateError(
+                f"stored evaluation (outer {j}, inner {k}) has seeds or a context this spec "
+                f"does not give it (θ={req.theta} against {tuple(self._thetas[j])}); the spec "
+                "changed since it was stored")
+        return req
 
     def _request_at(self, j: int, k: int, pending: list[Request], sobol_i: int) -> Request:
         """Position ``(j, k)`` of running context ``j``, chosen with the ``pending`` requests
@@ -1011,9 +1033,19 @@ class StudyDriver:
         mine = {(o.request.outer, o.request.inner): o for o in self.history}
         self.history = [mine[k] for o in observations
                         if (k := (o.request.outer, o.request.inner)) in used]
-        for obs in observations:
-            if (obs.request.outer, obs.request.inner) not in used:
+        # The partly told batch: its told requests are taken as stored, the others chosen
+        # with them pending, as the uninterrupted study chose them. Choosing the told ones
+        # again would ask this machine to repeat another's floating point: a study resumed
+        # by an orchestrator on another CPU (another BLAS kernel) or after a library upgrade
+        # would fail where a rounding difference in a fit moved an argmax. Their seeds and
+        # positions are still checked (the spec alone sets them).
+        rest = [o for o in observations if (o.request.outer, o.request.inner) not in used]
+        self._adopt = {(o.request.outer, o.request.inner): o.request for o in rest}
+        try:
+            for obs in rest:
                 tell_in_batch(obs)
+        finally:
+            self._adopt = {}
         return self
 
     # -- asynchronous mode -----------------------------------------------------------------
@@ -1187,7 +1219,9 @@ class StudyDriver:
             raise StudyStateError(
                 f"stored evaluation (outer {told.outer}, inner {told.inner}) z={told.z} "
                 f"θ={told.theta} is not what this spec asks (z={asked.z}, θ={asked.theta}); "
-                "the spec or the library version changed since it was stored")
+                "the spec or the library version changed since it was stored, or this "
+                "machine rounds the fits differently (another CPU or BLAS): a restore from the "
+                "study's checkpoint does not refit what was told and does not depend on it")
 
 
 def _check_checkpoint(checkpoint: dict[str, Any], n_told: int) -> None:

@@ -4,6 +4,7 @@ and the spec's limits."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -230,6 +231,54 @@ def test_restore_with_a_partly_told_batch_gives_the_same_study(m):
         rest = drive(d, order=reverse)
         assert [o.request for o in rest] == [o.request for o in full[m:]]
         assert d.policy.to_json() == policy
+
+
+def test_restore_from_a_checkpoint_takes_the_told_requests_of_a_partly_told_batch_as_stored(
+        monkeypatch):
+    """An orchestrator on another machine resumes a study cut inside a batch. The other
+    machine's acquisition chose (0, 3) a little differently (another CPU's BLAS rounds a fit
+    differently; emulated here by shifting that one argmax): the restore takes the told
+    request as stored, chooses the batch's untold ones with it pending, and the study goes
+    on exactly as the uninterrupted one on the other machine. Replay without a checkpoint
+    refits everything on this machine and still refuses it, saying why."""
+    from ctxcore.models.surrogate import Surrogate
+    from ctxcore.seeding import derive
+
+    sp = spec_2d()
+    assert batch_schedule(sp)[1] == [(0, 2), (0, 3), (1, 2), (1, 3)]
+    here = Surrogate.ucb_argmax
+    shifted = derive(sp.seed, "ucb", 0, 3)
+
+    def other_machine(self, theta, beta, seed, *args, **kwargs):
+        z = here(self, theta, beta, seed, *args, **kwargs)
+        return z + np.where(z > 0.5, -0.05, 0.05) if seed == shifted else z  # inside the box
+
+    monkeypatch.setattr(Surrogate, "ucb_argmax", other_machine)
+    there = StudyDriver(sp)
+    told = drive(there, n=6)  # batch 1 told up to (0, 3), the shifted point
+    checkpoint = there.checkpoint()
+    rest_there = drive(there)
+    monkeypatch.setattr(Surrogate, "ucb_argmax", here)
+    assert told[-1].request.kind == "ucb" and (told[-1].request.outer,
+                                               told[-1].request.inner) == (0, 3)
+    # this machine chooses (0, 3) elsewhere: the told point is not what it would ask
+    here_driver = StudyDriver(sp)
+    assert [o.request for o in drive(here_driver, n=4)] == [o.request for o in told[:4]]
+    assert not np.allclose(here_driver.ask_batch()[1].z, told[5].request.z, atol=1e-3)
+
+    d = StudyDriver.restore(sp, told, checkpoint)
+    assert d.ask_batch()[:2] == [o.request for o in told[4:]]
+    rest = drive(d)
+    assert [o.request for o in rest] == [o.request for o in rest_there]
+    assert [o.value for o in rest] == [o.value for o in rest_there]
+    assert d.policy.to_json() == there.policy.to_json()
+
+    with pytest.raises(StudyStateError, match="another CPU"):
+        StudyDriver.restore(sp, told)
+    # what the spec alone sets is still checked: a told request with other seeds is refused
+    bad = Observation(dataclasses.replace(told[4].request, seeds=(1, 2)), told[4].value)
+    with pytest.raises(StudyStateError, match="seeds or a context"):
+        StudyDriver.restore(sp, told[:4] + [bad, told[5]], checkpoint)
 
 
 def test_restore_rejects_an_observation_outside_the_batch():
