@@ -290,7 +290,7 @@ class StudyDriver:
             #: restore from a checkpoint: the told requests of the partly told batch, taken
             #: as stored instead of chosen again (another machine's rounding, or another
             #: library version, may choose a slightly different point)
-            self._adopt: dict[tuple[int, int], Request] = {}
+            self._as_stored: dict[tuple[int, int], Request] = {}
         #: ``parallel.mode: asynchronous``: requests in flight instead of batches (below)
         self.asynchronous = spec.parallel.asynchronous
         if self.asynchronous:
@@ -470,22 +470,22 @@ class StudyDriver:
         (all contexts share GP_o)."""
         for j in sorted({j for j, k in pairs if k == 0}):
             running = [self._thetas[i] for i in sorted(self._thetas)]
-            stored = [r for r in self._adopt.values() if r.outer == j]
+            stored = [r for r in self._as_stored.values() if r.outer == j]
             self._thetas[j] = np.array(stored[0].theta) if stored else \
                 self._batch_context(j, running)
             self._counts[j] = 0
         pending: list[Request] = []
         sobol_i = self._sobol_used
         for j, k in pairs:
-            req = self._adopted(j, k) or self._request_at(j, k, pending, sobol_i)
+            req = self._as_stored_at(j, k) or self._request_at(j, k, pending, sobol_i)
             sobol_i += req.kind == "sobol"
             pending.append(req)
             yield req
 
-    def _adopted(self, j: int, k: int) -> Request | None:
-        """The stored told request at ``(j, k)`` being restored (``_adopt``), checked against
-        what the spec alone sets: its context's θ and its seeds."""
-        req = self._adopt.get((j, k))
+    def _as_stored_at(self, j: int, k: int) -> Request | None:
+        """The stored told request at ``(j, k)`` being restored (``_as_stored``), checked
+        against what the spec alone sets: its context's θ and its seeds."""
+        req = self._as_stored.get((j, k))
         if req is None:
             return None
         seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
@@ -1040,12 +1040,12 @@ class StudyDriver:
         # would fail where a rounding difference in a fit moved an argmax. Their seeds and
         # positions are still checked (the spec alone sets them).
         rest = [o for o in observations if (o.request.outer, o.request.inner) not in used]
-        self._adopt = {(o.request.outer, o.request.inner): o.request for o in rest}
+        self._as_stored = {(o.request.outer, o.request.inner): o.request for o in rest}
         try:
             for obs in rest:
                 tell_in_batch(obs)
         finally:
-            self._adopt = {}
+            self._as_stored = {}
         return self
 
     # -- asynchronous mode -----------------------------------------------------------------
