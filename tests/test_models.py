@@ -62,6 +62,77 @@ def test_surrogate_posterior_equals_eq1():
     np.testing.assert_allclose(variance, y_std**2 * var, rtol=1e-7, atol=1e-12)
 
 
+def _constrained_nei_models(n: int = 40):
+    """A fitted target GP (learned noise) and a constraint GP with known noise on one box."""
+    from ctxcore.models.surrogate import ConstraintModel
+
+    target = fitted_surrogate(n=n, seed=3)
+    g = Surrogate(target.variables, target.contexts, noise="known")
+    rng = np.random.default_rng(4)
+    for x in target.X:
+        z, t = target.variables.from_unit(x[:2]), target.contexts.from_unit(x[2:])
+        g.add(z, t, float(z[0] + 0.3 * t[0] + 0.05 * rng.normal()), 0, 0.05**2)
+    g.fit(seed=2)
+    return target, ConstraintModel(g, "<=", 0.8)
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_baseline_cached_nei_equals_botorchs(constrained, monkeypatch):
+    """The qLogNEI whose baseline posterior is cached: BoTorch's joint posterior over
+    [X_baseline, X] (mean and covariance), its acquisition values and gradients, and the
+    argmax a study asks, all against BoTorch's own qLogNoisyExpectedImprovement."""
+    from botorch.acquisition import qLogNoisyExpectedImprovement
+    from botorch.acquisition.objective import GenericMCObjective
+    from botorch.models import ModelListGP
+    from botorch.sampling import SobolQMCNormalSampler
+
+    import ctxcore.models.surrogate as surrogate_module
+    from ctxcore.models.common import exact
+    from ctxcore.models.surrogate import BaselineCachedLogNEI
+
+    target, c = _constrained_nei_models()
+    t = np.array([0.7])
+    t_unit = target.contexts.to_unit(t)
+    zs = np.unique(np.array(target.X)[:, :2], axis=0)
+    base = torch.tensor(np.hstack([zs, np.broadcast_to(t_unit, (len(zs), 1))]), dtype=DTYPE)
+    kwargs = {"X_pending": torch.tensor([[0.3, 0.6, t_unit[0]]], dtype=DTYPE)}
+    model = target.model
+    if constrained:
+        model = ModelListGP(target.model, c.surrogate.model)
+        kwargs |= {"objective": GenericMCObjective(lambda Y, X=None: Y[..., 0]),
+                   "constraints": [lambda Y: c.slack(Y[..., 1])]}
+    X = torch.rand(16, 1, 3, generator=torch.Generator().manual_seed(0), dtype=DTYPE)
+    X[..., 2] = float(t_unit[0])
+    out = []
+    with exact():
+        for cls in (qLogNoisyExpectedImprovement, BaselineCachedLogNEI):
+            torch.manual_seed(5)  # the baseline's pruning draws from torch's generator
+            acq = cls(model, X_baseline=base, prune_baseline=True,
+                      sampler=SobolQMCNormalSampler(torch.Size([128]), seed=3), **kwargs)
+            Xg = X.clone().requires_grad_(True)
+            value = acq(Xg)
+            value.sum().backward()
+            out.append((acq, value.detach(), Xg.grad))
+        (ref, v_ref, g_ref), (new, v_new, g_new) = out
+        assert torch.equal(ref.X_baseline, new.X_baseline) and len(new.X_baseline) > 3
+        assert new._parts is not None  # the cached path ran, not BoTorch's fallback
+        Xq = torch.cat([X, kwargs["X_pending"].expand(16, 1, 3)], dim=-2)
+        full = torch.cat([ref.X_baseline.expand(16, -1, -1), Xq], dim=-2)
+        with torch.no_grad():
+            want = model.posterior(full).distribution
+            got = new._joint_posterior(Xq).distribution
+        torch.testing.assert_close(got.mean, want.mean, rtol=1e-9, atol=1e-10)
+        torch.testing.assert_close(got.covariance_matrix, want.covariance_matrix,
+                                   rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(v_new, v_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(g_new, g_ref, rtol=1e-6, atol=1e-8)
+    cons = [c] if constrained else []
+    z_new = target.nei_argmax(t, seed=7, constraints=cons)
+    monkeypatch.setattr(surrogate_module, "BaselineCachedLogNEI", qLogNoisyExpectedImprovement)
+    z_ref = target.nei_argmax(t, seed=7, constraints=cons)
+    np.testing.assert_allclose(z_new, z_ref, atol=1e-6)
+
+
 def test_surrogate_kernel_is_a_product():
     """κ((z,θ),(z',θ')) = κ_z(z,z')·κ_θ(θ,θ')·s²: pairs differing only in z, or only in θ."""
     s = fitted_surrogate()

@@ -18,7 +18,11 @@ from botorch.acquisition.objective import GenericMCObjective
 from botorch.models import ModelListGP, SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
+from botorch.posteriors import GPyTorchPosterior
 from botorch.sampling import SobolQMCNormalSampler
+from gpytorch.distributions import MultitaskMultivariateNormal, MultivariateNormal
+from linear_operator.operators import DenseLinearOperator
+from linear_operator.utils.cholesky import psd_safe_cholesky
 
 from ctxcore.errors import NotFittedError
 from ctxcore.models.common import (
@@ -52,6 +56,82 @@ def warp_variances(warp: str, y: np.ndarray, var: np.ndarray) -> np.ndarray:
     if warp == "bilog":
         return var / (1.0 + np.abs(y)) ** 2
     return var
+
+
+class BaselineCachedLogNEI(qLogNoisyExpectedImprovement):
+    """BoTorch's ``qLogNoisyExpectedImprovement`` with the joint posterior over
+    ``[X_baseline, X]`` computed from the baseline's part cached once per acquisition.
+
+    BoTorch asks the model for the posterior over the baseline and the candidates together
+    at every evaluation (its own TODO, GPyTorch issue 567), and GPyTorch then evaluates the
+    kernel between all ``n_b + q`` points and the ``n`` training points and solves with the
+    training covariance for all of them. With the cached root only the candidates' rows of
+    that posterior are used (``botorch.utils.low_rank.sample_cached_cholesky``), so all but
+    ``q`` rows are recomputed for nothing: on the constrained CAV study (two GPs, ``n`` = 247,
+    a pruned baseline of 102) one argmax took 6.2 s, 57 % of it scoring the 256 raw samples.
+    Here the baseline's kernel rows, their solve with the Cholesky factor of the training
+    covariance and their posterior block are computed at construction, and each evaluation
+    computes only the candidates' ``q`` rows: the same formulas (``μ = m + k(X, T) α``,
+    ``Σ = k − (L⁻¹k)ᵀ(L⁻¹k)`` with GPyTorch's ``α`` and training covariance, the outcome
+    transform and the model list's assembly BoTorch's own), equal to BoTorch's posterior up to
+    rounding (``tests/test_models.py``). Written by hand because neither library offers it.
+    """
+
+    def __init__(self, model: Any, X_baseline: torch.Tensor, **kwargs: Any) -> None:
+        super().__init__(model, X_baseline=X_baseline, **kwargs)
+        self._parts = None
+        models = list(model.models) if isinstance(model, ModelListGP) else [model]
+        if (self.posterior_transform is not None or not self._cache_root
+                or not all(isinstance(m, SingleTaskGP) and m.num_outputs == 1
+                           and getattr(m, "input_transform", None) is None for m in models)):
+            return  # BoTorch's own path
+        B = self.X_baseline
+        parts = []
+        with torch.no_grad():
+            for m in models:
+                m.posterior(B[:1])  # GPyTorch's prediction caches, as BoTorch's first call
+                ps = m.prediction_strategy
+                T = m.train_inputs[0]
+                L = psd_safe_cholesky(ps.lik_train_train_covar.to_dense())
+                kBT = m.covar_module(B, T).to_dense()
+                A_B = torch.linalg.solve_triangular(L, kBT.transpose(-1, -2), upper=False)
+                mean_B = m.mean_module(B) + kBT @ ps.mean_cache
+                cov_B = m.covar_module(B, B).to_dense() - A_B.transpose(-1, -2) @ A_B
+                parts.append((m, T, L, ps.mean_cache.detach(), A_B, mean_B, cov_B))
+        self._parts = parts
+
+    def _joint_posterior(self, X: torch.Tensor) -> GPyTorchPosterior:
+        """The posterior over ``[X_baseline, X]`` (``batch x q x d`` candidates)."""
+        B = self.X_baseline
+        batch = X.shape[:-2]
+        mvns = []
+        for m, T, L, alpha, A_B, mean_B, cov_B in self._parts:
+            kXT = m.covar_module(X, T).to_dense()  # batch x q x n
+            A_X = torch.linalg.solve_triangular(L, kXT.transpose(-1, -2), upper=False)
+            mean_X = m.mean_module(X) + (kXT @ alpha.unsqueeze(-1)).squeeze(-1)
+            cov_XB = m.covar_module(X, B).to_dense() - A_X.transpose(-1, -2) @ A_B
+            cov_XX = m.covar_module(X, X).to_dense() - A_X.transpose(-1, -2) @ A_X
+            top = torch.cat([cov_B.expand(*batch, *cov_B.shape), cov_XB.transpose(-1, -2)], -1)
+            cov = torch.cat([top, torch.cat([cov_XB, cov_XX], -1)], -2)
+            mean = torch.cat([mean_B.expand(*batch, mean_B.shape[-1]), mean_X], -1)
+            # an operator, as GPyTorch's posterior is: a dense tensor would be factorized
+            post = GPyTorchPosterior(MultivariateNormal(mean, DenseLinearOperator(cov)))
+            mvns.append(m.outcome_transform.untransform_posterior(post).distribution)
+        if len(mvns) == 1:
+            return GPyTorchPosterior(mvns[0])
+        return GPyTorchPosterior(MultitaskMultivariateNormal.from_independent_mvns(mvns=mvns))
+
+    def _get_samples_and_objectives(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._parts is None:
+            return super()._get_samples_and_objectives(X)
+        # BoTorch's cached-root branch, with the posterior from _joint_posterior
+        posterior = self._joint_posterior(X)
+        q = X.shape[-2]
+        n_w = posterior._extended_shape()[-2] // (self.X_baseline.shape[-2] + q)
+        q_in = q * n_w
+        self._set_sampler(q_in=q_in, posterior=posterior)
+        samples = self._get_f_X_samples(posterior=posterior, q_in=q_in)
+        return samples, self.objective(samples, X=X)
 
 
 #: Known noise variances are floored at this fraction of the targets' variance: a batch of
@@ -264,7 +344,7 @@ class Surrogate(HyperparameterBacked):
                 extra["X_pending"] = torch.tensor(np.array(
                     [np.concatenate([self.variables.to_unit(z), self.contexts.to_unit(t)])
                      for z, t in pending]), dtype=DTYPE)
-            acq = qLogNoisyExpectedImprovement(
+            acq = BaselineCachedLogNEI(
                 model, X_baseline=torch.tensor(baseline, dtype=DTYPE), sampler=sampler,
                 prune_baseline=True, **extra)
         return self._argmax_at(acq, theta, seed, opts)
