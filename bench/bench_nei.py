@@ -64,22 +64,26 @@ def quality(side: str, seeds: list[int]) -> None:
 
 
 def report() -> None:
-    from scipy.stats import wilcoxon
+    from bench.bench_policy_quality import compare
 
-    rows = [json.loads(line) for line in QUALITY.read_text().splitlines()]
+    # the two sides as two configs of the policy-quality record, paired by its own compare
+    rows = [{**json.loads(line), "config": json.loads(line)["side"]}
+            for line in QUALITY.read_text().splitlines()]
     out = {}
     for objective in OBJECTIVES:
-        by = {(r["side"], r["seed"]): r for r in rows if r["objective"] == objective}
-        seeds = sorted(s for (side, s) in by if side == "cached" and ("botorch", s) in by)
-        a = np.array([by[("cached", s)]["mean_normalized_regret"] for s in seeds])
-        b = np.array([by[("botorch", s)]["mean_normalized_regret"] for s in seeds])
-        same = int(np.sum(np.isclose(a, b, rtol=1e-9, atol=0)))
-        p = float(wilcoxon(a, b).pvalue) if len(seeds) > 1 and not np.allclose(a, b) else None
+        c = compare(rows, objective, "10x8", "cached", "botorch", "mean_normalized_regret")
+        if c is None:
+            continue
+        a, b = c["a"], c["b"]
+        seconds = {(r["config"], r["seed"]): r["seconds"] for r in rows
+                   if r["objective"] == objective}
+        seeds = sorted(s for (side, s) in seconds if side == "cached" and ("botorch", s) in seconds)
         out[objective] = {"seeds": seeds, "cached": a.tolist(), "botorch": b.tolist(),
-                          "ratio_of_means": float(a.mean() / b.mean()) if len(seeds) else None,
-                          "identical_seeds": same, "wilcoxon_p": p,
-                          "seconds_cached": sum(by[("cached", s)]["seconds"] for s in seeds),
-                          "seconds_botorch": sum(by[("botorch", s)]["seconds"] for s in seeds)}
+                          "ratio_of_means": float(a.mean() / b.mean()),
+                          "identical_seeds": int(np.sum(np.isclose(a, b, rtol=1e-9, atol=0))),
+                          "wilcoxon_p": c["p"],
+                          "seconds_cached": sum(seconds[("cached", s)] for s in seeds),
+                          "seconds_botorch": sum(seconds[("botorch", s)] for s in seeds)}
     write_result("nei_quality", out, "python bench/bench_nei.py --report")
 
 

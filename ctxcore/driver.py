@@ -436,6 +436,11 @@ class StudyDriver:
         return tuple(derive(self.spec.seed, "sim", j, k, r)
                      for r in range(self.spec.objective.simulations))
 
+    def _confirm_seeds(self, j: int, k: int) -> tuple[int, ...]:
+        """The seeds of the confirmation at ``(j, k)``, derived apart from the runs' (``sim``)."""
+        return tuple(derive(self.spec.seed, "confirm", j, k, r)
+                     for r in range(self.spec.objective.simulations))
+
     def _make_request(self) -> Request:
         j, k = self._outer, self._inner
         if self._theta is None:
@@ -444,8 +449,7 @@ class StudyDriver:
         n0 = self.spec.inner.initial if j == 0 else 0
         if k >= n0 + self.spec.inner.iterations and self.surrogate.n > 0:  # confirmations
             z = self._confirm_candidate(j)
-            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
-                          for r in range(self.spec.objective.simulations))
+            seeds = self._confirm_seeds(j, k)
             return Request(j, k, tuple(map(float, theta)), tuple(map(float, z)), seeds,
                            "confirm")
         if k < n0 or self.surrogate.n == 0:
@@ -488,9 +492,7 @@ class StudyDriver:
         req = self._as_stored.get((j, k))
         if req is None:
             return None
-        seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
-                      for r in range(self.spec.objective.simulations)) \
-            if req.kind == "confirm" else self._seeds(j, k)
+        seeds = self._confirm_seeds(j, k) if req.kind == "confirm" else self._seeds(j, k)
         if req.seeds != seeds or not np.allclose(req.theta, self._thetas[j], atol=1e-9):
             raise StudyStateError(
                 f"stored evaluation (outer {j}, inner {k}) has seeds or a context this spec "
@@ -511,8 +513,7 @@ class StudyDriver:
             also = [self.variables.to_unit(r.z) for r in pending
                     if r.outer == j and r.kind == "confirm"]
             z = self._confirm_candidate(j, theta, also)
-            seeds = tuple(derive(self.spec.seed, "confirm", j, k, r)
-                          for r in range(self.spec.objective.simulations))
+            seeds = self._confirm_seeds(j, k)
             kind = "confirm"
         elif k < n0 or self.surrogate.n == 0:
             z = self.variables.from_unit(self._sobol_z[sobol_i % len(self._sobol_z)])
