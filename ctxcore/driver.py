@@ -34,8 +34,8 @@ runs: the driver is the sequential one.
 (at most q per context, at most P contexts with positions left to ask; a context that has
 asked its last position frees its slot for the next context at once), each told value is
 applied the moment it arrives (its data, conditioned on at once; GP_o's hyperparameters
-refitted as often as synchronous batches would, once per P·q values, and at a context's last
-value; then, if it was its context's last, z*, GP_s's refit and a new policy), and a new
+refitted as often as synchronous batches would, once per P·q values; then, if it was its
+context's last, z*, GP_s's refit and a new policy), and a new
 request is asked into the freed slot with every request in flight pending. No worker then
 waits for a batch's slowest request or for the refit between batches, but the points depend
 on the order in which evaluations end: the same order of tells gives the same study (the
@@ -1117,7 +1117,7 @@ class StudyDriver:
             self._add_values(request, targets)
             self._since_refit += 1
         finishes = len(self._told_at[j]) >= self.inner_total(j)
-        if self.surrogate.n > 0 and self._async_refit_due(finishes):
+        if self.surrogate.n > 0 and self._async_refit_due():
             self._refitted, self._since_refit = True, 0
             if self._fitting:
                 self._refit(request)
@@ -1136,17 +1136,20 @@ class StudyDriver:
                           checkpoint=self.checkpoint(),
                           solutions=() if solution is None else (solution,))
 
-    def _async_refit_due(self, finishes: bool) -> bool:
+    def _async_refit_due(self) -> bool:
         """Whether this tell refits GP_o's hyperparameters (and the outcomes' GPs): at the
-        first value, at a context's last (its z* from fresh hyperparameters), and once
-        ``P·q·surrogate.refit_every`` values were told since the last refit: as often as the
-        synchronous batches refit. In between, each value is conditioned on with the
-        hyperparameters the GP has (exact, and cheap next to a fit, which would otherwise be
-        the serial part between any two requests). A function of the order of tells alone,
-        so restore refits where the study did."""
+        first value and once ``P·q·surrogate.refit_every`` values were told since the last
+        refit: as often as the synchronous batches refit. In between, each value is
+        conditioned on with the hyperparameters the GP has (exact, and cheap next to a fit,
+        which would otherwise be the serial part between any two requests). A context's last
+        value is no exception: its z* comes from hyperparameters at most P·q values old. (A
+        refit there too was most of this mode's GP_o fits, all of them at the study's end,
+        where contexts finish one after another with no run left to hide them behind;
+        docs/scaling.md, "GP_o not refitted at a context's end".) A function of the order of
+        tells alone, so restore refits where the study did."""
         par = self.spec.parallel
         cadence = par.contexts * par.inner_batch * self.spec.surrogate.refit_every
-        return not self._refitted or finishes or self._since_refit >= cadence
+        return not self._refitted or self._since_refit >= cadence
 
     def _async_solution_refit_due(self) -> bool:
         """Whether a finished context refits GP_s's hyperparameters: at the first solution,

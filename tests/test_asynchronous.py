@@ -1,6 +1,6 @@
 """``parallel.mode: asynchronous`` (issue 15): up to P·q requests always in flight, each value
-applied the moment it is told (the hyperparameters refitted once per P·q values and at a
-context's last), a new request asked into the freed slot. The
+applied the moment it is told (the hyperparameters refitted once per P·q values, a
+context's last value included in the count), a new request asked into the freed slot. The
 points depend on the order of tells, so determinism is stated for a given order, and restore
 puts the requests in flight back, the same points."""
 
@@ -90,16 +90,19 @@ def test_each_value_is_applied_at_once_and_the_freed_slot_asked_with_it():
         d.tell(req, value_of(req))
         assert d.surrogate.n == 2 + i
         assert (d.surrogate.params is fitted) == (i < 3)
-    told = 5
+    told, fitted = 5, d.surrogate.params
     while not d.solutions:  # context 1's values first: it finishes, context 0 still runs
         req = next(r for r in d.ask_batch() if r.outer == 1)
         d.tell(req, value_of(req))
         told += 1
-        if d.solutions:  # its last value refits, out of the cadence, for its z*
-            assert d.surrogate.params is not fitted
-        fitted = d.surrogate.params
+        # no refit at its last value either (3 values since the refit): conditioned on, and
+        # z* from the hyperparameters the GP has
+        assert d.surrogate.params is fitted and d.surrogate.n == told
     assert d.solutions[0].outer == 1 and d.policy_version == 1 and told == 8
     assert d.position == (0, 4)  # the oldest running context, four of its values told
+    req = d.ask_batch()[0]
+    d.tell(req, value_of(req))
+    assert d.surrogate.params is not fitted  # the fourth value since the refit
 
 
 @pytest.fixture(scope="module")
