@@ -276,7 +276,9 @@ class SurrogateSpec(_Model):
     #: refit the hyperparameters (warm-started) at every ``refit_every``-th inner step of a
     #: context and at its last step; between refits each new value is conditioned on with the
     #: last fitted hyperparameters (the exact posterior, no marginal-likelihood fit). ``1``
-    #: refits after every value, as the paper does. Applies to the outcomes' GPs too.
+    #: refits after every value, as the paper does. Applies to the outcomes' GPs too. With
+    #: ``parallel.mode: asynchronous``: once per ``P·q·refit_every`` values told, a context's
+    #: last value no exception (and at the first value).
     refit_every: Annotated[int, Field(ge=1, le=MAX_REFIT_EVERY)] = 1
     #: ``1``: each refit is fitted on the data as they were one step earlier (one request;
     #: with ``parallel`` batches one batch) and runs on a background thread while that step's
