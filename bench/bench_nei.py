@@ -67,8 +67,8 @@ def report() -> None:
     from bench.bench_policy_quality import compare
 
     # the two sides as two configs of the policy-quality record, paired by its own compare
-    rows = [{**json.loads(line), "config": json.loads(line)["side"]}
-            for line in QUALITY.read_text().splitlines()]
+    rows = [{**r, "config": r["side"]}
+            for r in map(json.loads, QUALITY.read_text().splitlines())]
     out = {}
     for objective in OBJECTIVES:
         c = compare(rows, objective, "10x8", "cached", "botorch", "mean_normalized_regret")

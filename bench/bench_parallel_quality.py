@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -114,6 +115,33 @@ def report() -> dict[str, Any]:
     return out
 
 
+def rules(old: Path, config: str) -> dict[str, Any]:
+    """One config's records here against the same config's records of an older rule (another
+    JSON-lines file, e.g. from a worktree of the old code), both against the sequential
+    ``paper`` records here: mean normalized regret (and mean error), paired by seed."""
+    label = f"{config}_old"
+    rows = load() + [r | {"config": label} for r in map(json.loads, old.read_text().splitlines())
+                     if r.get("config") == config]
+    out: dict[str, Any] = {}
+    for o in OBJECTIVES:
+        for a, b in [(config, "paper"), (label, "paper"), (config, label)]:
+            c = pq.compare(rows, o, "10x8", a, b, "mean_normalized_regret")
+            ce = pq.compare(rows, o, "10x8", a, b, "mean_error")
+            if c is None or ce is None:
+                continue
+            out.setdefault(o, {})[f"{a}_vs_{b}"] = {
+                "seeds": c["n"],
+                "ratio_of_means": round(float(np.mean(c["a"]) / np.mean(c["b"])), 3),
+                "ratio_of_medians": round(float(c["ratio"]), 3),
+                "wilcoxon_p": round(float(c["p"]), 4), "wins": c["wins"],
+                "nregret_a": [round(float(x), 5) for x in c["a"]],
+                "nregret_b": [round(float(x), 5) for x in c["b"]],
+                "mean_error_a": round(float(np.mean(ce["a"])), 4),
+                "mean_error_b": round(float(np.mean(ce["b"])), 4),
+                "error_p": round(float(ce["p"]), 4)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -121,7 +149,15 @@ def main() -> None:
     r.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
     r.add_argument("--config", nargs="+", default=["paper", "p4q2"], choices=list(CONFIGS))
     sub.add_parser("report")
+    ru = sub.add_parser("rules", help="a config here against an older rule's records of it")
+    ru.add_argument("old", type=Path, help="the older rule's JSON lines")
+    ru.add_argument("--config", default="p4q2async", choices=list(CONFIGS))
+    ru.add_argument("--name", default="parallel_quality_async_gpo")
     args = ap.parse_args()
+    if args.cmd == "rules":
+        write_result(args.name, rules(args.old, args.config),
+                     command="python bench/bench_parallel_quality.py " + " ".join(sys.argv[1:]))
+        return
     if args.cmd == "run":
         run(args.seeds, args.config)
     write_result("parallel_quality", report(),
