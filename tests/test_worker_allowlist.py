@@ -1,6 +1,6 @@
 """A real ``ctx worker`` re-checks ``CTX_OBJECTIVE_MODULES`` before importing an import-path
 objective (issue 14): a module outside its allowlist is an objective error, never imported;
-registered names always run."""
+registered names always run; its pool processes start with the built-in objectives imported."""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ REDIS_DB = 6  # this file's Redis database (9, 12, 13 belong to other tests and 
 #: touches ``<marks>/<module>`` so the test sees whether the worker imported it.
 MODULE_TEXT = '''
 import os
+import sys
 from pathlib import Path
 
 Path(os.environ["CTX_TEST_IMPORTS"], __name__).touch()
@@ -37,6 +38,13 @@ Path(os.environ["CTX_TEST_IMPORTS"], __name__).touch()
 
 def f(z, theta, seed):
     return {"value": float(z[0]) + float(theta[0]) + seed}
+
+
+def preloaded(z, theta, seed):
+    """1 when the built-in objectives' modules were imported before this batch reached the
+    pool process (nothing on an import-path objective's way imports them)."""
+    return {"value": float(all(m in sys.modules for m in (
+        "ctxcore.objectives.synthetic", "ctxcore.objectives.cav.sim", "scipy.special")))}
 '''
 
 
@@ -89,6 +97,21 @@ def test_worker_refuses_import_path_outside_its_allowlist(worker) -> None:
         out = run("synthetic.quadratic1d")
         assert len(out.runs) == 1 and isinstance(out.runs[0]["value"], float)
         assert sorted(p.name for p in marks.iterdir()) == ["ctx_allowed_mod"]
+    finally:
+        executor.close()
+
+
+@pytest.mark.timeout(120)
+def test_the_pool_processes_start_with_the_builtin_objectives_imported(worker) -> None:
+    """The worker's parent imports them before Celery forks its pool, so no child spends its
+    first batch importing SciPy and CasADi (docs/scaling.md)."""
+    from services.api.executors import CeleryExecutor
+
+    broker, _ = worker
+    executor = CeleryExecutor(broker)
+    try:
+        batch = Batch.repeat(ObjectiveHandle("ctx_allowed_mod:preloaded", {}), [0.0], [0.0], [1])
+        assert executor.submit(batch).result(60).runs == [{"value": 1.0}]
     finally:
         executor.close()
 

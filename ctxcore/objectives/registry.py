@@ -72,7 +72,11 @@ def register(
     return deco
 
 
-def _load_builtins() -> None:
+def load_builtins() -> None:
+    """Import (once) the modules that register the built-in objectives.
+
+    Any lookup does this itself; a process that forks workers calls it first so that every
+    child starts with them imported (``services.worker.tasks``)."""
     for module in _BUILTIN_MODULES:
         try:
             importlib.import_module(module)
@@ -83,13 +87,13 @@ def _load_builtins() -> None:
 
 def names() -> list[str]:
     """Every registered objective name, sorted."""
-    _load_builtins()
+    load_builtins()
     return sorted(_REGISTRY)
 
 
 def info(name: str) -> ObjectiveInfo:
     """The registry entry of ``name``; raises :class:`UnknownObjectiveError` with the choices."""
-    _load_builtins()
+    load_builtins()
     try:
         return _REGISTRY[name]
     except KeyError:

@@ -10,7 +10,7 @@ from celery import Task
 from ctxcore import shared
 from ctxcore.errors import ObjectiveError
 from ctxcore.executors import Batch, Run, run_batch
-from ctxcore.objectives.registry import ObjectiveHandle
+from ctxcore.objectives.registry import ObjectiveHandle, load_builtins
 from services.api.limits import objective_refusal
 from services.api.settings import Settings
 from services.keys import shared_key
@@ -27,6 +27,13 @@ shared.add_loader(_load_shared)
 #: ``CTX_OBJECTIVE_MODULES`` of this worker: the module prefixes whose import-path objectives
 #: it runs (the API checks the same list; a worker does not trust whoever wrote to the broker).
 ALLOWED_MODULES = Settings().objective_module_prefixes
+
+# The built-in objectives imported here, in the worker's parent process, before Celery forks its
+# pool: every child then starts with them (scipy.special, CasADi, ...) imported, where each would
+# otherwise spend 0.3-0.5 s of CPU on the imports of its first batch: with 16 children on 2
+# cores, seconds of a short study's critical path (docs/scaling.md, "Objectives imported
+# before the pool forks").
+load_builtins()
 
 
 @app.task(name="ctx.run_batch", bind=True)
