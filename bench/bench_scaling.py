@@ -177,9 +177,10 @@ def main() -> None:
                     fh.write(json.dumps(res) + "\n")
                 print(f"{setting} N={n}: {res['wall_s']} s, {res['evaluations_per_min']} "
                       f"evaluations/min", flush=True)
+    # the table beside its record: another record's table never lands in bench/results/
     name = "scaling" if path == RUNS else path.stem
     write_result(name, report(path), command="python bench/bench_scaling.py " +
-                 " ".join(sys.argv[1:]))
+                 " ".join(sys.argv[1:]), directory=path.parent)
 
 
 if __name__ == "__main__":

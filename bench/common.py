@@ -96,9 +96,10 @@ def apply_sets(d: dict[str, Any], items: list[str]) -> dict[str, Any]:
     return d
 
 
-def write_result(name: str, figures: dict[str, Any], command: str | None = None) -> Path:
-    """Write ``bench/results/NAME.json`` and print the figures."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
+def write_result(name: str, figures: dict[str, Any], command: str | None = None,
+                 directory: Path = RESULTS) -> Path:
+    """Write ``DIRECTORY/NAME.json`` (default ``bench/results/``) and print the figures."""
+    directory.mkdir(parents=True, exist_ok=True)
     doc = {
         "name": name,
         "command": command or "ctx bench " + name,
@@ -106,7 +107,7 @@ def write_result(name: str, figures: dict[str, Any], command: str | None = None)
         "machine": machine_info(),
         "date": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    path = RESULTS / f"{name}.json"
+    path = directory / f"{name}.json"
     path.write_text(json.dumps(doc, indent=2) + "\n")
     print(json.dumps(figures, indent=2))
     print(f"wrote {path}")
