@@ -92,6 +92,10 @@ def run_one(setting: str, workers: int, latency: float, spread: float = 0.0) -> 
                             workers=workers, resume_on_start=False)
         rt = start_runtime(settings, scan_orphans=False)
         try:
+            # a started service: its model stack warmed up (ctxcore.warmup), as a long-running
+            # orchestrator's is by the time a study comes
+            if not rt.warmed.wait(120):
+                raise SystemExit("the orchestrator's warm-up did not end in 120 s")
             sp = StudySpec.model_validate(spec(setting, latency, spread=spread))
             t0 = time.monotonic()
             sid = rt.service.create(sp).id

@@ -39,7 +39,7 @@ class EmbeddedRun:
         n = (os.cpu_count() or 1) if workers is None else workers
         self.settings = Settings(database_url=f"sqlite:///{(self.out / 'ctx.db').resolve()}",
                                  broker_url=None, workers=n, lease_ttl=10.0,
-                                 resume_on_start=False)
+                                 resume_on_start=False, warm_up=False)
         self.console = Console(stderr=True)
         self.runtime: ServiceRuntime = start_runtime(self.settings, resume=False,
                                                      scan_orphans=False)

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import gc
 import logging
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -40,6 +41,9 @@ class ServiceRuntime:
     orchestrator: Orchestrator
     service: StudyService
     metrics: ServiceMetrics
+    #: Set once the start-up warm-up ended (at once when there is none: ``warm_up`` off, or
+    #: a serving-only replica).
+    warmed: threading.Event = field(default_factory=threading.Event)
 
     def close(self) -> None:
         """Stop the runners (studies stay resumable), then the executor and the database."""
@@ -82,7 +86,27 @@ def start_runtime(settings: Settings, *, migrate: bool = True, resume: bool | No
         resumed = orchestrator.resume_all()
         if resumed:
             log.info("resumed %d studies: %s", len(resumed), ", ".join(resumed))
-    return ServiceRuntime(db, store, orchestrator, service, metrics)
+    runtime = ServiceRuntime(db, store, orchestrator, service, metrics)
+    if settings.warm_up and settings.orchestrate:
+        threading.Thread(target=_warm_up, args=(runtime.warmed,), name="ctx-warm-up",
+                         daemon=True).start()
+    else:
+        runtime.warmed.set()
+    return runtime
+
+
+def _warm_up(done: threading.Event) -> None:
+    """:func:`ctxcore.warmup.warm_up`, logged; a failure costs the first study its imports,
+    never the service."""
+    from ctxcore.warmup import warm_up
+
+    try:
+        log.info("model stack warmed up in %.1f s", warm_up())
+    except Exception:
+        log.warning("model stack warm-up failed (the first study pays its imports instead)",
+                    exc_info=True)
+    finally:
+        done.set()
 
 
 async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
