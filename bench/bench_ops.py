@@ -1,10 +1,13 @@
 """Per-operation costs behind the 1,000-worker plan (docs/scaling.md).
 
-    python bench/bench_ops.py      # -> bench/results/scaling_ops.json
+    python bench/bench_ops.py             # -> bench/results/scaling_ops.json
+    python bench/bench_ops.py --sql-only  # the SQL part alone -> scaling_ops_sql.json
 
 * SQL: the writes of one evaluation of 4 one-run batches (``open_evaluation``, 4 ×
   ``store_batch_result``, ``finish_evaluation`` with a checkpoint) on SQLite and PostgreSQL,
-  50 evaluations each: milliseconds per operation, evaluations per second one writer sustains.
+  50 evaluations each: milliseconds per operation, evaluations per second one writer sustains;
+  then 50 more whose 4 batches are marked dispatched in one ``mark_dispatched_many`` call
+  and whose 4 batch results are stored in one ``store_batch_results`` call.
 * Celery round trip: 50 one-run zero-latency batches one after the other through ``ctx worker
   -c 4`` on Redis (database 12): median submit-to-result; then 400 submitted at once: tasks/s.
 * The driver's serial part: one 36-evaluation ``synthetic.latency`` study with zero latency,
@@ -33,18 +36,22 @@ BROKER = "redis://127.0.0.1:6379/12"
 def sql_costs(url: str, n: int = 50) -> dict[str, Any]:
     from ctxcore.executors import split_batches
     from services.api.db import Database, upgrade
-    from services.api.store import EvaluationOutcome, Store
+    from services.api.store import BatchResult, EvaluationOutcome, Store
 
     upgrade(url)
     store = Store(Database(url))
     study = store.create_study("ops", {"name": "ops"})
     cp = {"format": 1, "n_told": 0, "surrogate": {"p": [0.1] * 50}, "solutions": []}
-    t_open, t_batch, t_finish = [], [], []
+    t_open, t_batch, t_finish, t_mark = [], [], [], []
     for i in range(n):
         seeds = [1, 2, 3, 4]
         t0 = time.perf_counter()
         eid, _ = store.open_evaluation(study.id, i, i // 4, i % 4, "ucb", [0.1, 0.2], [0.3, 0.4],
                                        seeds, split_batches(seeds, 1))
+        ta = time.perf_counter()
+        for b in range(4):
+            store.mark_dispatched(eid, b)
+        t_mark.append((time.perf_counter() - ta) / 4)
         t1 = time.perf_counter()
         for b in range(4):
             store.store_batch_result(study.id, eid, b, [{"value": 0.5}], "w", 0.3, b)
@@ -59,11 +66,29 @@ def sql_costs(url: str, n: int = 50) -> dict[str, Any]:
         t_finish.append(t3 - t2)
     per_eval = statistics.median(o + 4 * b + f for o, b, f in
                                  zip(t_open, t_batch, t_finish, strict=True))
+    # the same 4 batch results stored in one call, as a runner's poll that found them finished
+    # together does (Store.store_batch_results: one transaction)
+    t_many, t_mark_many = [], []
+    for i in range(n, 2 * n):
+        seeds = [1, 2, 3, 4]
+        eid, _ = store.open_evaluation(study.id, i, i // 4, i % 4, "ucb", [0.1, 0.2], [0.3, 0.4],
+                                       seeds, split_batches(seeds, 1))
+        t0 = time.perf_counter()
+        store.mark_dispatched_many([(eid, b, True) for b in range(4)])
+        t_mark_many.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        store.store_batch_results(study.id, [BatchResult(eid, b, [{"value": 0.5}], "w", 0.3, b)
+                                             for b in range(4)])
+        t_many.append(time.perf_counter() - t0)
     return {"open_evaluation_ms": round(1e3 * statistics.median(t_open), 2),
             "store_batch_result_ms": round(1e3 * statistics.median(t_batch), 2),
             "finish_evaluation_ms": round(1e3 * statistics.median(t_finish), 2),
             "per_evaluation_ms": round(1e3 * per_eval, 2),
-            "evaluations_per_s_one_writer": round(1 / per_eval, 1)}
+            "evaluations_per_s_one_writer": round(1 / per_eval, 1),
+            "store_batch_results_4_in_one_call_ms": round(1e3 * statistics.median(t_many), 2),
+            "mark_dispatched_ms": round(1e3 * statistics.median(t_mark), 2),
+            "mark_dispatched_many_4_in_one_call_ms": round(1e3 * statistics.median(t_mark_many),
+                                                           2)}
 
 
 def celery_costs() -> dict[str, Any]:
@@ -151,6 +176,7 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
     from service_fixtures import scratch_pg_database
 
+    sql_only = "--sql-only" in sys.argv[1:]  # -> bench/results/scaling_ops_sql.json
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
         figures["sql_sqlite"] = sql_costs(f"sqlite:///{d}/ops.db")
@@ -158,6 +184,9 @@ def main() -> None:
     with scratch_pg_database() as url:
         figures["sql_postgresql"] = sql_costs(url)
         print("postgresql", figures["sql_postgresql"], flush=True)
+    if sql_only:
+        write_result("scaling_ops_sql", figures, command="python bench/bench_ops.py --sql-only")
+        return
     figures["celery"] = celery_costs()
     print("celery", figures["celery"], flush=True)
     figures["driver_serial"] = driver_costs()

@@ -61,8 +61,16 @@ class ResultSink(Protocol[K_contra]):
         is false for a resubmission that does not count (a batch lost by the broker). A sink
         that persists attempts (the SQL store) continues the count of an earlier process."""
 
+    def dispatched_many(self, items: list[tuple[K_contra, bool]]) -> list[int]:
+        """:meth:`dispatched` for several jobs submitted in one turn, in one call (a store
+        may record them in one transaction); their attempt numbers, in order."""
+
     def stored(self, key: K_contra, outcome: BatchOutcome) -> None:
         """The job finished: keep its outcome (idempotently: a job may finish twice)."""
+
+    def stored_many(self, items: list[tuple[K_contra, BatchOutcome]]) -> None:
+        """Every job one poll found finished, in one call: :meth:`stored` for each, in their
+        order (a store may write them in one transaction)."""
 
     def attempt_failed(self, key: K_contra, attempt: int, reason: str) -> None:
         """An attempt of the job failed for ``reason`` (it may be resubmitted)."""
@@ -78,6 +86,16 @@ class CountingSink(Generic[K]):
         n = self.attempts.get(key, 0) + (1 if counted else 0)
         self.attempts[key] = max(1, n)
         return self.attempts[key]
+
+    def dispatched_many(self, items: list[tuple[K, bool]]) -> list[int]:
+        return [self.dispatched(key, counted) for key, counted in items]
+
+    def stored(self, key: K, outcome: BatchOutcome) -> None:
+        raise NotImplementedError
+
+    def stored_many(self, items: list[tuple[K, BatchOutcome]]) -> None:
+        for key, outcome in items:
+            self.stored(key, outcome)
 
 
 class MemorySink(CountingSink[K]):
@@ -204,8 +222,10 @@ class BatchRunner:
                     elif job is not None and group(job.key) not in dropped:
                         queue.append(job)
                 window = self._window()
-                while queue and len(flight) < window:
-                    self._submit(queue.popleft(), sink, flight, counted=True)
+                if queue and len(flight) < window:  # every job the window lets in at once
+                    self._submit_all([queue.popleft() for _ in
+                                      range(min(len(queue), window - len(flight)))],
+                                     sink, flight, counted=True)
                 if not flight:  # nothing to wait for: draw on (or end the loop)
                     if drawing and self._stopping():
                         report.interrupted = True
@@ -225,14 +245,17 @@ class BatchRunner:
                     return report
                 now = time.monotonic()
                 failed: list[tuple[_InFlight[K], str | None]] = []  # None: lost, not counted
+                finished: list[tuple[K, BatchOutcome]] = []
                 for fut in done:
                     item = flight.pop(fut)
                     reason = _failure(fut)
                     if reason is _OK:
-                        sink.stored(item.job.key, fut.result())
-                        report.stored += 1
+                        finished.append((item.job.key, fut.result()))
                     else:
                         failed.append((item, reason))  # type: ignore[arg-type]
+                if finished:  # every batch of this poll in one call: one store transaction
+                    sink.stored_many(finished)
+                    report.stored += len(finished)
                 if self.timeout is not None:
                     for fut, item in list(flight.items()):
                         if item.started is None and (fut.running() or fut.done()):
@@ -283,7 +306,21 @@ class BatchRunner:
     def _submit(self, job: Job[K], sink: ResultSink[K],
                 flight: dict[futures.Future[BatchOutcome], _InFlight[K]], *,
                 counted: bool) -> None:
-        attempt = sink.dispatched(job.key, counted)
+        self._submit_all([job], sink, flight, counted=counted)
+
+    def _submit_all(self, jobs: list[Job[K]], sink: ResultSink[K],
+                    flight: dict[futures.Future[BatchOutcome], _InFlight[K]], *,
+                    counted: bool) -> None:
+        """Record the jobs' attempts (one sink call), then submit them one by one. Stopped
+        while the executor is unreachable, the jobs not submitted yet keep their recorded
+        attempt, as a single job does."""
+        attempts = sink.dispatched_many([(job.key, counted) for job in jobs]) \
+            if len(jobs) > 1 else [sink.dispatched(jobs[0].key, counted)]
+        for job, attempt in zip(jobs, attempts, strict=True):
+            self._submit_one(job, attempt, flight)
+
+    def _submit_one(self, job: Job[K], attempt: int,
+                    flight: dict[futures.Future[BatchOutcome], _InFlight[K]]) -> None:
         delay = 0.5
         while True:
             try:

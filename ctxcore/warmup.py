@@ -5,10 +5,10 @@ The first study of a fresh process imports what the model code loads lazily (Sci
 mpmath, at the first kernel built; about 650 modules in all) and runs every torch, GPyTorch
 and BoTorch path for the first time. The two imports alone take 0.34–0.44 s and 0.57–0.73 s
 in a fresh interpreter that has the orchestrator's modules (5 runs). On the 36-evaluation
-study of ``bench/bench_scaling.py`` driven in process, the first study of a process took
-0.6–2.2 s (median 1.0 s, 6 processes) longer than the second; after :func:`warm_up`, median
-0.5 s (6 processes, on a host whose speed drifted by ±30 % from run to run). A long-running
-orchestrator calls it once at start-up (1.2–2.5 s), so that its first study does not pay.
+study of ``bench/bench_scaling.py`` driven in process, the first study of a process took a
+median 1.0–2.1 s longer than the second (two runs of 6 processes); after :func:`warm_up`,
+0.5 and −0.8 s (``bench/bench_warmup.py``). A long-running orchestrator calls it once at
+start-up (1.2–2.6 s), so that its first study does not pay.
 
 The warm-up drives a tiny study (:class:`ctxcore.driver.StudyDriver`, one context and one
 variable, four evaluations told a closed-form value), so it runs the code the studies run:

@@ -359,6 +359,55 @@ class Held(Scripted):
             fut.set_result(run_batch(batch))
 
 
+def test_the_batches_one_poll_finds_finished_reach_the_sink_in_one_call():
+    """So that a store writes them in one transaction (``Store.store_batch_results``)."""
+    ex = Held(hold={0, 2, 4})
+
+    class Calls(MemorySink[int]):
+        def __init__(self) -> None:
+            super().__init__()
+            self.calls: list[list[int]] = []
+
+        def stored_many(self, items: list[tuple[int, BatchOutcome]]) -> None:
+            self.calls.append(sorted(k for k, _ in items))
+            super().stored_many(items)
+
+    sink = Calls()
+
+    def draw():
+        yield from _jobs(4)  # job 3 (seeds 6, 7) is not held: done at its submission
+        ex.release()  # the three held ones end together, before the next poll
+
+    report = BatchRunner(ex).run(draw(), sink)
+    assert sink.calls == [[3], [0, 1, 2]] and report.stored == 4
+    assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(8))
+
+
+def test_the_jobs_a_freed_window_lets_in_are_recorded_dispatched_in_one_call():
+    """So that a store marks them in one transaction (``Store.mark_dispatched_many``)."""
+    ex = Held(hold={0, 2})
+
+    class Calls(MemorySink[int]):
+        def __init__(self) -> None:
+            super().__init__()
+            self.many: list[list[int]] = []
+
+        def dispatched_many(self, items: list[tuple[int, bool]]) -> list[int]:
+            self.many.append([k for k, _ in items])
+            return super().dispatched_many(items)
+
+    sink = Calls()
+
+    def draw():
+        yield from _jobs(4)  # jobs 0 and 1 fill the window of 2; 2 and 3 wait in the queue
+        ex.release()  # both end together: two slots free at one turn
+
+    report = BatchRunner(ex, window=2).run(draw(), sink)
+    assert sink.many == [[2, 3]] and report.stored == 4
+    assert sink.attempts == {0: 1, 1: 1, 2: 1, 3: 1}
+    assert [r["seed"] for r in results_of(sink.outcomes)] == list(range(8))
+
+
 def test_a_lazy_source_is_drawn_ahead_of_a_full_window():
     """With the window full the runner still draws (the next request is chosen while the
     batches in flight run) and queues what it drew until a slot frees."""

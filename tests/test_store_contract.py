@@ -5,7 +5,8 @@ processes (each racer has its own engine and connections, as separate orchestrat
   are those of a runner holding an older epoch of the same owner;
 * ``open_evaluation``: one evaluation row (and one set of batch rows) whoever opens it;
 * ``finish_evaluation``: told once, counters incremented once, the study's one checkpoint;
-* ``store_batch_result``: stored once, one run row per (evaluation, run index).
+* ``store_batch_result`` and ``store_batch_results`` (a poll's batches in one
+  transaction): stored once, one run row per (evaluation, run index).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from sqlalchemy import func, select
 
 from services.api.db import Database
 from services.api.models import BatchRow, CheckpointRow, EvaluationRow, RunRow
-from services.api.store import EvaluationConflict, EvaluationOutcome, Store
+from services.api.store import BatchResult, EvaluationConflict, EvaluationOutcome, Store
 
 RACERS = 6
 SEEDS = [11, 12, 13, 14]
@@ -199,6 +200,66 @@ def test_store_batch_result_stores_each_run_once(store: Store, kind: str) -> Non
     runs = store.runs(eid)
     assert [(r.run_index, r.seed) for r in runs] == list(enumerate(SEEDS))
     assert store.get_study(sid).simulations_done == 4
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("kind", KINDS)
+def test_store_batch_results_in_one_call_race_single_stores_and_each_batch_is_stored_once(
+        store: Store, kind: str) -> None:
+    """A runner's poll stores its finished batches in one transaction
+    (``store_batch_results``), raced by other processes storing the same batches one by
+    one and all at once: each batch is stored once, by exactly one call."""
+    sid, epoch, eid = _leased_evaluation(store)
+    fence = {"owner": "o", "epoch": epoch}
+
+    def result(b: int, i: int) -> BatchResult:
+        return BatchResult(eid, b, [{"value": float(i)}, {"value": float(i)}], f"w{i}", 0.1,
+                           2 * b)
+    calls = [((sid, [result(0, i), result(1, i)]), fence) if i % 2 == 0 else
+             ((sid, eid, i % 4 // 2, result(0, i).results, f"w{i}", 0.1, 2 * (i % 4 // 2)),
+              fence) for i in range(RACERS)]
+    many = [c for i, c in enumerate(calls) if i % 2 == 0]
+    single = [c for i, c in enumerate(calls) if i % 2 == 1]
+    got = race(kind, store.db.url, "store_batch_results", many) + \
+        race(kind, store.db.url, "store_batch_result", single)
+    stored = [b for args, _, ok in got if len(args) == 2
+              for b, hit in zip((0, 1), ok, strict=True) if hit]
+    stored += [args[2] for args, _, ok in got if len(args) > 2 and ok]
+    assert sorted(stored) == [0, 1]  # once per batch, over every call
+    assert [(r.run_index, r.seed) for r in store.runs(eid)] == list(enumerate(SEEDS))
+    assert store.get_study(sid).simulations_done == 4
+
+
+def test_store_batch_results_skips_stored_and_repeated_batches_and_is_fenced(
+        store: Store) -> None:
+    sid, epoch, eid = _leased_evaluation(store)
+    runs = [{"value": 1.0}, {"value": 2.0}]
+    first, again = BatchResult(eid, 1, runs, "w1", 0.2, 2), BatchResult(eid, 1, runs, "w2", 0.3, 2)
+    assert not any(store.store_batch_results(sid, [first], owner="x", epoch=epoch))
+    assert store.runs(eid) == [] and store.get_study(sid).simulations_done == 0
+    assert store.store_batch_results(sid, [first, again], owner="o", epoch=epoch) == [True, False]
+    assert store.store_batch_results(sid, [BatchResult(eid, 0, runs, "w3", 0.1, 0), again],
+                                     owner="o", epoch=epoch) == [True, False]
+    assert [(r.run_index, r.seed, r.value) for r in store.runs(eid)] == \
+        [(0, 11, 1.0), (1, 12, 2.0), (2, 13, 1.0), (3, 14, 2.0)]
+    assert store.get_study(sid).simulations_done == 4
+    assert store.store_batch_results(sid, [], owner="o", epoch=epoch) == []
+
+
+def test_mark_dispatched_many_counts_each_batch_in_one_call(store: Store) -> None:
+    sid, epoch, eid = _leased_evaluation(store)
+    assert store.mark_dispatched_many([(eid, 0, True), (eid, 1, True)]) == [1, 1]
+    # a lost batch resubmitted (not counted) beside a counted retry of the other
+    assert store.mark_dispatched_many([(eid, 0, False), (eid, 1, True)]) == [1, 2]
+    assert store.store_batch_result(sid, eid, 0, [{"value": 1.0}] * 2, "w", 0.1, 0,
+                                    owner="o", epoch=epoch)
+    # a stored batch keeps its status and count; the other goes on counting
+    assert store.mark_dispatched_many([(eid, 0, True), (eid, 1, True)]) == [1, 3]
+    assert store.mark_dispatched(eid, 1) == 4
+    rows = {b.batch_index: b for b in store.batches(eid)}
+    assert (rows[0].status, rows[0].attempts) == ("done", 1)
+    assert (rows[1].status, rows[1].attempts) == ("dispatched", 4)
+    assert store.mark_dispatched_many([]) == []
 
 
 def test_a_told_evaluation_is_never_replaced(store: Store) -> None:

@@ -55,7 +55,7 @@ from ctxcore.runner import BatchRunner, Job, RunFailed, by_request, request_fail
 from ctxcore.spec import StudySpec
 from services.api.errors import failure_message
 from services.api.models import ACTIVE_STATUSES
-from services.api.store import EvaluationOutcome, Store
+from services.api.store import BatchResult, EvaluationOutcome, Store
 
 log = logging.getLogger("ctx.orchestrator")
 
@@ -413,21 +413,39 @@ class _BatchSink:
         self.runner, self.states, self.complete = runner, states, complete
 
     def dispatched(self, key: tuple[int, int], counted: bool) -> int:
-        return self.runner.store.mark_dispatched(self.states[key[0]].eval_id, key[1],
-                                                 counted=counted)
+        return self.dispatched_many([(key, counted)])[0]
+
+    def dispatched_many(self, items: list[tuple[tuple[int, int], bool]]) -> list[int]:
+        return self.runner.store.mark_dispatched_many(
+            [(self.states[i].eval_id, b, counted) for (i, b), counted in items])
 
     def stored(self, key: tuple[int, int], outcome: BatchOutcome) -> None:
-        r, st = self.runner, self.states[key[0]]
-        if key[1] in st.results:
+        self.stored_many([(key, outcome)])
+
+    def stored_many(self, items: list[tuple[tuple[int, int], BatchOutcome]]) -> None:
+        """Store the batches of one poll in one transaction, then tell each evaluation they
+        completed, in their order."""
+        r = self.runner
+        new: list[tuple[tuple[int, int], BatchOutcome]] = []
+        for key, outcome in items:  # a batch that finished twice: its first outcome
+            if key[1] not in self.states[key[0]].results and all(k != key for k, _ in new):
+                new.append((key, outcome))
+        if not new:
             return
-        r.store.store_batch_result(r.study_id, st.eval_id, key[1], outcome.runs,
-                                   outcome.worker, outcome.seconds, st.offsets[key[1]],
-                                   owner=r.orch.owner, epoch=r.epoch)
-        r.orch._observe_batch(outcome.seconds)
-        st.results[key[1]] = list(outcome.runs)
-        st.workers.add(outcome.worker)
-        if len(st.results) == len(st.batches):
-            self.complete(key[0])
+        r.store.store_batch_results(
+            r.study_id, [BatchResult(self.states[i].eval_id, b, o.runs, o.worker, o.seconds,
+                                     self.states[i].offsets[b]) for (i, b), o in new],
+            owner=r.orch.owner, epoch=r.epoch)
+        completed: list[int] = []
+        for (i, b), outcome in new:
+            st = self.states[i]
+            r.orch._observe_batch(outcome.seconds)
+            st.results[b] = list(outcome.runs)
+            st.workers.add(outcome.worker)
+            if len(st.results) == len(st.batches):
+                completed.append(i)
+        for i in completed:
+            self.complete(i)
 
     def attempt_failed(self, key: tuple[int, int], attempt: int, reason: str) -> None:
         self.runner.store.batch_failed(self.states[key[0]].eval_id, key[1], reason)

@@ -13,7 +13,8 @@ Guarantees (the same on SQLite and PostgreSQL):
   is still ``(owner, epoch)``;
 * a told (``done`` or ``failed``) evaluation is never deleted or replaced;
 * a batch result is stored at most once: a second result for a stored batch key
-  ``(evaluation, batch index)`` is ignored (:meth:`Store.store_batch_result` returns ``False``);
+  ``(evaluation, batch index)`` is ignored (:meth:`Store.store_batch_result` returns ``False``;
+  :meth:`Store.store_batch_results` stores the batches of one runner poll in one transaction);
 * returned rows are detached snapshots; changing them changes nothing in the database.
 """
 
@@ -31,6 +32,7 @@ from sqlalchemy import (
     case,
     cast,
     func,
+    insert,
     or_,
     select,
     type_coerce,
@@ -56,6 +58,20 @@ from services.api.models import (
 
 class EvaluationConflict(Exception):
     """A request at a position whose evaluation is already told (it is never replaced)."""
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One finished batch to store (:meth:`Store.store_batch_results`): its evaluation row and
+    index, its runs' results, which worker ran it and how long, and the index of its first
+    run within the evaluation."""
+
+    evaluation_id: int
+    batch_index: int
+    results: list[dict[str, float]]
+    worker: str | None
+    seconds: float | None
+    run_offset: int
 
 
 @dataclass(frozen=True)
@@ -297,16 +313,30 @@ class Store:
     def mark_dispatched(self, evaluation_id: int, batch_index: int, counted: bool = True) -> int:
         """Record one more attempt of a batch (``counted=False``: a resubmission after the
         executor lost it, not an attempt); returns the attempt count."""
+        return self.mark_dispatched_many([(evaluation_id, batch_index, counted)])[0]
+
+    def mark_dispatched_many(self, batches: Sequence[tuple[int, int, bool]]) -> list[int]:
+        """:meth:`mark_dispatched` for ``(evaluation id, batch index, counted)`` of several
+        batches in one transaction (the batches a runner submits in one turn); their attempt
+        counts, in order."""
+        now = utcnow()
+        attempts: list[int] = []
         with self.db.session(write=True) as s:
-            s.execute(update(BatchRow)
-                      .where(BatchRow.evaluation_id == evaluation_id,
-                             BatchRow.batch_index == batch_index, BatchRow.status != "done")
-                      .values(status="dispatched",
-                              attempts=BatchRow.attempts + (1 if counted else 0),
-                              started_at=utcnow()))
-            return int(s.scalar(select(BatchRow.attempts).where(
-                BatchRow.evaluation_id == evaluation_id,
-                BatchRow.batch_index == batch_index)) or 0)
+            for evaluation_id, batch_index, counted in batches:
+                n = s.execute(update(BatchRow)
+                              .where(BatchRow.evaluation_id == evaluation_id,
+                                     BatchRow.batch_index == batch_index,
+                                     BatchRow.status != "done")
+                              .values(status="dispatched",
+                                      attempts=BatchRow.attempts + (1 if counted else 0),
+                                      started_at=now)
+                              .returning(BatchRow.attempts)).scalar_one_or_none()
+                if n is None:  # stored already (a late duplicate): its count as it stands
+                    n = s.scalar(select(BatchRow.attempts).where(
+                        BatchRow.evaluation_id == evaluation_id,
+                        BatchRow.batch_index == batch_index))
+                attempts.append(int(n or 0))
+        return attempts
 
     def store_batch_result(self, study_id: str, evaluation_id: int, batch_index: int,
                            results: list[dict[str, float]], worker: str | None,
@@ -314,28 +344,43 @@ class Store:
                            epoch: int | None = None) -> bool:
         """Store a batch's runs once; ``False`` (and nothing written) if already stored, or
         when fenced by ``(owner, epoch)`` and the lease is not that."""
+        return self.store_batch_results(
+            study_id, [BatchResult(evaluation_id, batch_index, results, worker, seconds,
+                                   run_offset)], owner=owner, epoch=epoch)[0]
+
+    def store_batch_results(self, study_id: str, batches: Sequence[BatchResult],
+                            owner: str | None = None, epoch: int | None = None) -> list[bool]:
+        """:meth:`store_batch_result` for several batches of one study in one transaction
+        (the batches a runner's poll found finished): whether each was stored; all ``False``
+        (nothing written) when fenced. A batch already stored, also earlier in ``batches``,
+        is ignored."""
         now = utcnow()
+        stored = [False] * len(batches)
         with self.db.session(write=True) as s:
             if not self._lock_study(s, study_id, owner, epoch):
-                return False
-            res = s.execute(update(BatchRow)
-                            .where(BatchRow.evaluation_id == evaluation_id,
-                                   BatchRow.batch_index == batch_index,
-                                   BatchRow.status != "done")
-                            .values(status="done", results=results, worker=worker,
-                                    seconds=seconds, finished_at=now, error=None))
-            if res.rowcount != 1:
-                return False
-            batch = s.scalar(select(BatchRow).where(BatchRow.evaluation_id == evaluation_id,
-                                                    BatchRow.batch_index == batch_index))
-            assert batch is not None
-            for i, (seed, r) in enumerate(zip(batch.seeds, results, strict=True)):
-                s.add(RunRow(evaluation_id=evaluation_id, batch_id=batch.id,
-                             run_index=run_offset + i, seed=int(seed), value=float(r["value"]),
-                             metrics=r))
-            s.execute(update(StudyRow).where(StudyRow.id == study_id)
-                      .values(simulations_done=StudyRow.simulations_done + len(results)))
-            return True
+                return stored
+            runs: list[dict[str, Any]] = []
+            for i, b in enumerate(batches):
+                # compare-and-set on "not stored yet", returning what the run rows need
+                row = s.execute(update(BatchRow)
+                                .where(BatchRow.evaluation_id == b.evaluation_id,
+                                       BatchRow.batch_index == b.batch_index,
+                                       BatchRow.status != "done")
+                                .values(status="done", results=b.results, worker=b.worker,
+                                        seconds=b.seconds, finished_at=now, error=None)
+                                .returning(BatchRow.id, BatchRow.seeds)).one_or_none()
+                if row is None:
+                    continue
+                runs += [{"evaluation_id": b.evaluation_id, "batch_id": row.id,
+                          "run_index": b.run_offset + k, "seed": int(seed),
+                          "value": float(r["value"]), "metrics": r}
+                         for k, (seed, r) in enumerate(zip(row.seeds, b.results, strict=True))]
+                stored[i] = True
+            if runs:
+                s.execute(insert(RunRow), runs)
+                s.execute(update(StudyRow).where(StudyRow.id == study_id)
+                          .values(simulations_done=StudyRow.simulations_done + len(runs)))
+            return stored
 
     def batch_failed(self, evaluation_id: int, batch_index: int, error: str) -> None:
         with self.db.session(write=True) as s:
