@@ -65,10 +65,11 @@ class Settings(BaseSettings):
     #: from its cache, but drives no study; studies it creates or resumes wait for an
     #: orchestrating replica's supervisor to pick them up (within a third of the lease TTL).
     orchestrate: bool = True
-    #: An orchestrating process drives a tiny study on a background thread at start-up (about
-    #: 2 s of one core; ``ctxcore.warmup``), so that its first study does not pay the model
-    #: stack's one-time imports and first calls (0.7–1.5 s) on its critical path.
-    #: ``Runtime.warmed`` is set once it ended. ``ctx run`` (one study, started at once) skips it.
+    #: An orchestrating process drives a tiny study on a background thread at start-up (1–2.6
+    #: s of one core; ``ctxcore.warmup``), so that its first study does not pay the model
+    #: stack's one-time imports and first calls (1–2 s) on its critical path.
+    #: ``ServiceRuntime.warmed`` is set once it ended. ``ctx run`` (one study, started at
+    #: once) skips it.
     warm_up: bool = True
 
     @property
