@@ -52,20 +52,22 @@ def _racer(url: str, method: str, args: tuple[Any, ...], kwargs: dict[str, Any],
         db.dispose()
 
 
-def race(kind: str, url: str, method: str,
+def race(kind: str, url: str, method: str | Sequence[str],
          calls: Sequence[tuple[tuple[Any, ...], dict[str, Any]]]) -> list[Any]:
-    """Run ``Store.<method>(*args, **kwargs)`` for every call at once, in threads or in
-    processes, released together by a barrier; their results (no racer may raise)."""
+    """Run ``Store.<method>(*args, **kwargs)`` for every call at once (``method``: one name,
+    or one per call), in threads or in processes, released together by a barrier; their
+    results (no racer may raise)."""
+    methods = [method] * len(calls) if isinstance(method, str) else list(method)
     if kind == "threads":
         barrier: Any = threading.Barrier(len(calls))
         out: Any = queue.Queue()
-        workers: list[Any] = [threading.Thread(target=_racer, args=(url, method, a, k, barrier,
-                                                                    out)) for a, k in calls]
+        workers: list[Any] = [threading.Thread(target=_racer, args=(url, m, a, k, barrier, out))
+                              for m, (a, k) in zip(methods, calls, strict=True)]
     else:
         ctx = mp.get_context("fork")
         barrier, out = ctx.Barrier(len(calls)), ctx.Queue()
-        workers = [ctx.Process(target=_racer, args=(url, method, a, k, barrier, out))
-                   for a, k in calls]
+        workers = [ctx.Process(target=_racer, args=(url, m, a, k, barrier, out))
+                   for m, (a, k) in zip(methods, calls, strict=True)]
     for w in workers:
         w.start()
     got = [out.get(timeout=120) for _ in calls]
@@ -207,8 +209,9 @@ def test_store_batch_result_stores_each_run_once(store: Store, kind: str) -> Non
 def test_store_batch_results_in_one_call_race_single_stores_and_each_batch_is_stored_once(
         store: Store, kind: str) -> None:
     """A runner's poll stores its finished batches in one transaction
-    (``store_batch_results``), raced by other processes storing the same batches one by
-    one and all at once: each batch is stored once, by exactly one call."""
+    (``store_batch_results``), raced by other racers storing the same batches together and
+    one by one (``store_batch_result``), all released at once: each batch is stored once, by
+    exactly one call."""
     sid, epoch, eid = _leased_evaluation(store)
     fence = {"owner": "o", "epoch": epoch}
 
@@ -218,10 +221,9 @@ def test_store_batch_results_in_one_call_race_single_stores_and_each_batch_is_st
     calls = [((sid, [result(0, i), result(1, i)]), fence) if i % 2 == 0 else
              ((sid, eid, i % 4 // 2, result(0, i).results, f"w{i}", 0.1, 2 * (i % 4 // 2)),
               fence) for i in range(RACERS)]
-    many = [c for i, c in enumerate(calls) if i % 2 == 0]
-    single = [c for i, c in enumerate(calls) if i % 2 == 1]
-    got = race(kind, store.db.url, "store_batch_results", many) + \
-        race(kind, store.db.url, "store_batch_result", single)
+    methods = ["store_batch_results" if i % 2 == 0 else "store_batch_result"
+               for i in range(RACERS)]
+    got = race(kind, store.db.url, methods, calls)
     stored = [b for args, _, ok in got if len(args) == 2
               for b, hit in zip((0, 1), ok, strict=True) if hit]
     stored += [args[2] for args, _, ok in got if len(args) > 2 and ok]
