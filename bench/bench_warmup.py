@@ -2,9 +2,9 @@
 
 Each round starts two fresh interpreters, one after the other: ``cold`` imports what the
 orchestrator imports (``services.api.main``) and drives the 36-evaluation study of
-``bench/bench_scaling.py`` in process twice (zero latency, tells oldest first, values from the
-objective's closed form); ``warm`` calls :func:`ctxcore.warmup.warm_up` first. The figure is
-the first study's wall time minus the second's, within each process, so that the host's speed,
+``bench/bench_scaling.py`` in process twice (zero latency, tells oldest first, the objective's
+noiseless value plus noise); ``warm`` calls :func:`ctxcore.warmup.warm_up` first. The figure
+is the first study's wall time minus the second's, within each process, so that the host's speed,
 which drifts from minute to minute here, mostly cancels. Both studies ask the same points
 (checked: a digest of every z).
 
@@ -33,6 +33,7 @@ torch.set_default_dtype(torch.float64)  # as start_runtime does
 import services.api.main  # noqa: F401  (the orchestrator's imports)
 from bench.bench_scaling import spec
 from ctxcore.driver import StudyDriver
+from ctxcore.objectives import get
 from ctxcore.spec import StudySpec
 
 out = {}
@@ -40,6 +41,7 @@ if sys.argv[1] == "warm":
     from ctxcore.warmup import warm_up
     out["warm_up_s"] = warm_up()
 sp = StudySpec.model_validate(spec("p8q2async", 0.0))
+f = get(sp.objective.name).objective()
 
 def study():
     d, q, rng, zs = StudyDriver(sp), deque(), np.random.default_rng(0), []
@@ -48,9 +50,7 @@ def study():
             if all((r.outer, r.inner) != (x.outer, x.inner) for x in q):
                 q.append(r)
         r = q.popleft()
-        (z1, z2), (t1, t2) = r.z, r.theta
-        d.tell(r, float((z1 - (0.5 + 0.3 * np.sin(3 * t1))) ** 2 + (z2 - t1 * t2 / 2) ** 2
-                        + 0.05 * rng.standard_normal()))
+        d.tell(r, float(f.noiseless([r.z], [r.theta])[0] + 0.05 * rng.standard_normal()))
         zs.append(r.z)
     return hashlib.sha256(repr(zs).encode()).hexdigest()[:12]
 

@@ -11,15 +11,14 @@ median 1.0–2.1 s longer than the second (two runs of 6 processes); after :func
 start-up (1.2–2.6 s), so that its first study does not pay.
 
 The warm-up drives a tiny study (:class:`ctxcore.driver.StudyDriver`, one context and one
-variable, four evaluations told a closed-form value), so it runs the code the studies run:
-the Sobol points, GP_o's fit and UCB argmax, z*, GP_s's fit and a log-det outer step. Every
-random choice of the driver is seeded and forks torch's generator, so nothing it does changes
-what a later study asks (``tests/test_warmup.py``).
+variable, four evaluations told the objective's noiseless value), so it runs the code the
+studies run: the Sobol points, GP_o's fit and UCB argmax, z*, GP_s's fit and a log-det outer
+step. Every random choice of the driver is seeded and forks torch's generator, so nothing it
+does changes what a later study asks (``tests/test_warmup.py``).
 """
 
 from __future__ import annotations
 
-import math
 import time
 
 #: The tiny study: 1 initial context with 2 Sobol points and 1 UCB step, then a log-det
@@ -38,11 +37,13 @@ WARMUP_SPEC = {
 def warm_up() -> float:
     """Drive the tiny study to its end in this process; returns the seconds it took."""
     from ctxcore.driver import StudyDriver
+    from ctxcore.objectives import get
     from ctxcore.spec import StudySpec
 
     t0 = time.perf_counter()
-    driver = StudyDriver(StudySpec.model_validate(WARMUP_SPEC))
+    spec = StudySpec.model_validate(WARMUP_SPEC)
+    f = get(spec.objective.name).objective()
+    driver = StudyDriver(spec)
     while (req := driver.ask()) is not None:
-        z, t = req.z[0], req.theta[0]
-        driver.tell(req, (z - (0.5 + 0.3 * math.sin(3 * t))) ** 2)
+        driver.tell(req, float(f.noiseless([req.z], [req.theta])[0]))
     return time.perf_counter() - t0

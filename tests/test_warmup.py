@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from ctxcore.driver import StudyDriver
+from ctxcore.objectives import get
 from ctxcore.spec import StudySpec
 from ctxcore.warmup import warm_up
 
@@ -33,12 +34,12 @@ SPEC = {
 
 
 def _asked(spec: dict) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-    """Every (θ, z) a study asks, told the closed-form objective."""
-    driver, asked = StudyDriver(StudySpec.model_validate(spec)), []
+    """Every (θ, z) a study asks, told the objective's noiseless value."""
+    sp = StudySpec.model_validate(spec)
+    f = get(sp.objective.name).objective()
+    driver, asked = StudyDriver(sp), []
     while (req := driver.ask()) is not None:
-        z, t = np.array(req.z), np.array(req.theta)
-        target = np.array([2 * t[0] + 3 * t[1], 4 * t[0] - t[1], t[0] * t[1]])
-        driver.tell(req, float(np.sum((z - target) ** 2)))
+        driver.tell(req, float(f.noiseless([req.z], [req.theta])[0]))
         asked.append((req.theta, req.z))
     return asked
 

@@ -426,18 +426,18 @@ class _BatchSink:
         """Store the batches of one poll in one transaction, then tell each evaluation they
         completed, in their order."""
         r = self.runner
-        new: list[tuple[tuple[int, int], BatchOutcome]] = []
+        new: dict[tuple[int, int], BatchOutcome] = {}
         for key, outcome in items:  # a batch that finished twice: its first outcome
-            if key[1] not in self.states[key[0]].results and all(k != key for k, _ in new):
-                new.append((key, outcome))
+            if key[1] not in self.states[key[0]].results:
+                new.setdefault(key, outcome)
         if not new:
             return
         r.store.store_batch_results(
             r.study_id, [BatchResult(self.states[i].eval_id, b, o.runs, o.worker, o.seconds,
-                                     self.states[i].offsets[b]) for (i, b), o in new],
+                                     self.states[i].offsets[b]) for (i, b), o in new.items()],
             owner=r.orch.owner, epoch=r.epoch)
         completed: list[int] = []
-        for (i, b), outcome in new:
+        for (i, b), outcome in new.items():
             st = self.states[i]
             r.orch._observe_batch(outcome.seconds)
             st.results[b] = list(outcome.runs)
