@@ -22,6 +22,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite refit       # surrogate.refit_every: 3
     python bench/bench_policy_quality.py run --suite refit_lag   # surrogate.refit_lag: 1
     python bench/bench_policy_quality.py run --suite lmc         # solution_model.outputs: lmc
+    python bench/bench_policy_quality.py run --suite pseudo      # solution_model.pseudo_contexts
     python bench/bench_policy_quality.py report
 """
 
@@ -89,6 +90,12 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # run again by the same code as its paired baseline (like paper_rerun)
     "lmc": {"solution_model": {"outputs": "lmc"}},
     "independent_rerun": {"solution_model": {"outputs": "independent"}},
+    # the served GP_s fitted on 128 pseudo contexts besides the studied ones (the surrogate's
+    # argmax_z μ_o there); the count fixed before any run, not tuned. The study is the paper's
+    # bit for bit (tests/test_pseudo_contexts.py), so each such study also scores the paper's
+    # policy of the same study: "pseudo_base", the paired baseline by the same code
+    "pseudo": {"solution_model": {"pseudo_contexts": 128}},
+    "pseudo_base": {},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -120,6 +127,8 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
     # the LMC against independent outputs and the paper's ICM, all run by the same code
     "lmc": [(o, "10x8", c) for o in ("synthetic.nonsmooth_reference", "synthetic.discontinuous")
             for c in ("lmc", "independent_rerun")],
+    # GP_s on pseudo contexts, on every objective (each task records "pseudo_base" too)
+    "pseudo": [(o, "10x8", "pseudo") for o in OBJECTIVES],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "independent", "qlognei")],
@@ -146,14 +155,24 @@ def spec_for(objective: str, budget: str, config: str, seed: int) -> Any:
     return StudySpec.model_validate(d), obj
 
 
-def run_task(objective: str, budget: str, config: str, seed: int) -> dict[str, Any]:
+def run_task(objective: str, budget: str, config: str, seed: int) -> list[dict[str, Any]]:
+    """The task's records: one, or for ``pseudo`` also its study's ``pseudo_base`` policy
+    (GP_s on the studied contexts, restored from the study's checkpoint under the paper's
+    spec; ``seconds`` is the pseudo study's)."""
     from ctxcore import run_study
+    from ctxcore.driver import Observation, StudyDriver
 
     spec, obj = spec_for(objective, budget, config, seed)
     t0 = time.perf_counter()
     result = run_study(spec)
-    return record(objective, budget, config, seed, result.policy, obj,
-                  time.perf_counter() - t0, spec)
+    seconds = time.perf_counter() - t0
+    out = [record(objective, budget, config, seed, result.policy, obj, seconds, spec)]
+    if config == "pseudo":
+        base, _ = spec_for(objective, budget, "pseudo_base", seed)
+        obs = [Observation(e.request, e.value) for e in result.evaluations]
+        plain = StudyDriver.restore(base, obs, result.checkpoint).policy
+        out.append(record(objective, budget, "pseudo_base", seed, plain, obj, seconds, base))
+    return out
 
 
 def record(objective: str, budget: str, config: str, seed: int, policy: Any, obj: Any,
@@ -188,9 +207,10 @@ def cmd_run(suites: list[str], seeds: list[int], shard: str) -> None:
     t_start = time.perf_counter()
     JSONL.parent.mkdir(parents=True, exist_ok=True)
     for i, task in enumerate(todo, 1):
-        rec = run_task(*task)
+        recs = run_task(*task)
         with JSONL.open("a") as fh:
-            fh.write(json.dumps(rec) + "\n")
+            fh.writelines(json.dumps(r) + "\n" for r in recs)
+        rec = recs[0]
         elapsed = time.perf_counter() - t_start
         eta = elapsed / i * (len(todo) - i)
         print(f"[{i}/{len(todo)}] {task[0]} {task[1]} {task[2]} seed {task[3]}: error "
@@ -348,7 +368,9 @@ def cmd_report() -> None:
             ("lmc", "independent_rerun", "lmc", "independent", "The LMC solution model at "
              "10x8: `lmc` against `independent_rerun` (the same code)"),
             ("lmc", "paper_rerun", "lmc", "ICM", "The LMC solution model at 10x8: `lmc` against "
-             "`paper_rerun` (the ICM, the same code)")):
+             "`paper_rerun` (the ICM, the same code)"),
+            ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 10x8: "
+             "`pseudo` against the paper's policy of the same studies (`pseudo_base`)")):
         lines += _paired_section(rows, config, against, a, b, title)
     info = machine_info()
     cpu = info.get("cpu", info["processor"])

@@ -251,6 +251,7 @@ class StudyDriver:
         self.history: list[Observation] = []
         self.solutions: list[Solution] = []
         self.policy: Policy | None = None
+        self._pseudo_thetas: np.ndarray | None = None  # solution_model.pseudo_contexts
         self._outer = 0
         self._inner = 0
         self._theta: np.ndarray | None = None
@@ -899,8 +900,46 @@ class StudyDriver:
         return self.solution_model.posterior(np.atleast_2d(theta))[0][0]
 
     def _publish(self) -> None:
-        art = self.solution_model.export(version=self.policy_version, study_id=self.study_id)
+        model = self.solution_model
+        if (self.spec.solution_model.pseudo_contexts and self.surrogate.params is not None
+                and self.solution_model.params is not None):
+            model = self._policy_model()
+        art = model.export(version=self.policy_version, study_id=self.study_id)
+        if model is not self.solution_model:  # the policy's solutions: the studied contexts'
+            art["solutions"] = self.solution_model.solution_pairs()
+            art["pseudo_contexts"] = self.spec.solution_model.pseudo_contexts
         self.policy = Policy(art)
+
+    def _policy_model(self) -> SolutionModel:
+        """The served policy's GP_s with ``solution_model.pseudo_contexts``: GP_s's data plus
+        the surrogate's recommendation at each pseudo context (:meth:`Surrogate.recommend_at`,
+        the rule of ``inner.returns``), conditioned on all of them with GP_s's own
+        hyperparameters: the pseudo contexts' z are more values of the function GP_s was
+        fitted to (the same rule at other contexts), so no second fit. Measured on one seed
+        each of ``synthetic.discontinuous`` and ``synthetic.context4`` at 10 × 8 with 128
+        pseudo contexts, against a refit of the hyperparameters on all points: normalized
+        regret 0.0301 / 0.00084 against 0.0282 / 0.00086, the study 40 s against 90 s (the
+        paper's policy: 0.104 / 0.0208, 31 s). A function of the study's state (the
+        checkpointed models), so a restored study serves the same policy; GP_s itself, which
+        chooses the contexts, is left as it is."""
+        sm, version = self.spec.solution_model, self.policy_version
+        if self._pseudo_thetas is None:
+            u = sobol(self.contexts.dim, sm.pseudo_contexts, derive(self.spec.seed, "pseudo"))
+            self._pseudo_thetas = self.contexts.from_unit(
+                self.spec.context_distribution.from_uniform(u))
+        zs = self.surrogate.recommend_at(
+            self._pseudo_thetas, self.spec.inner.returns,
+            seed=derive(self.spec.seed, "pseudo-z", version),
+            constraints=list(self.constraints.values()), delta=self.spec.inner.delta)
+        model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
+                              outputs=sm.outputs, noise=sm.noise, dkl_steps=sm.dkl_steps,
+                              dkl_lr=sm.dkl_lr, distribution=self.spec.context_distribution)
+        for sol in self.solutions:
+            model.add(np.array(sol.theta), np.array(sol.z))
+        for theta, z in zip(self._pseudo_thetas, zs, strict=True):
+            model.add(theta, z)
+        model.load(dict(self.solution_model.params or {}))
+        return model
 
     # -- checkpoint and restore ------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

@@ -37,6 +37,8 @@ MAX_REFIT_EVERY = 100
 #: Upper limits of ``parallel``: inner loops run at once, points per inner step.
 MAX_PARALLEL_CONTEXTS = 64
 MAX_INNER_BATCH = 32
+#: pseudo contexts of the served policy (their GP_s has n + this many points: cubic in it)
+MAX_PSEUDO_CONTEXTS = 1_000
 
 T = TypeVar("T")
 
@@ -303,6 +305,16 @@ class SolutionModelSpec(_Model):
     #: that a context where z* is not identifiable does not drag the policy (with constraints:
     #: the spread of the feasible optimum; needs independent outputs or one variable)
     noise: Literal["learned", "argmax_spread"] = "learned"
+    #: the served policy's GP_s is fitted on the studied contexts' z* and on this many more
+    #: contexts (quasi-random points of ``outer.context_distribution``, fixed per study), each
+    #: with the surrogate's own recommendation there by the rule of ``inner.returns``:
+    #: ``argmax_z μ_o(z, θ)``, or the evaluated z (of any context) with the best posterior
+    #: mean at θ, feasible with probability >= 1 - ``inner.delta``. So between the studied
+    #: contexts the policy follows GP_o's optimum instead of interpolating z* (which averages
+    #: two branches where z* jumps). The outer loop still chooses contexts with GP_s on the
+    #: studied contexts alone: the study asks the same points; only the policy changes.
+    #: 0 (the default): the paper's GP_s on the studied contexts
+    pseudo_contexts: Annotated[int, Field(ge=0, le=MAX_PSEUDO_CONTEXTS)] = 0
     dkl_steps: Annotated[int, Field(ge=1, le=20_000)] = 300
     dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01
 
@@ -382,6 +394,14 @@ class StudySpec(_Model):
                 len(self.variables) > 1 and sm.outputs in ("icm", "lmc"))):
             raise ValueError("solution_model.noise 'argmax_spread' needs solution_model.outputs "
                              "'independent' (or one variable) and a matern32/rbf kernel")
+        if sm.pseudo_contexts and sm.noise == "argmax_spread":
+            raise ValueError("solution_model.pseudo_contexts does not go with noise "
+                             "'argmax_spread' (the pseudo contexts' z has no spread): use "
+                             "noise 'learned' or pseudo_contexts 0")
+        if sm.pseudo_contexts and self.inner.returns == "best_observed":
+            raise ValueError("solution_model.pseudo_contexts needs inner.returns "
+                             "'posterior_mean' or 'best_evaluated_mean' (a context never "
+                             "evaluated has no best observed z)")
         if (self.outer.sampling == "ipv" and len(self.variables) > 1
                 and sm.outputs in ("icm", "lmc")):
             raise ValueError("outer.sampling 'ipv' with several variables needs "

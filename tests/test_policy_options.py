@@ -532,6 +532,12 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
      "outer.sampling"),
     ({"solution_model": {"noise": "argmax_spread", "kernel": "dkl"}},
      "solution_model.noise"),
+    ({"solution_model": {"pseudo_contexts": 8, "noise": "argmax_spread"}},
+     "solution_model.pseudo_contexts"),
+    ({"solution_model": {"pseudo_contexts": 8}, "inner": {"returns": "best_observed"}},
+     "solution_model.pseudo_contexts"),
+    ({"solution_model": {"pseudo_contexts": -1}}, "solution_model.pseudo_contexts"),
+    ({"solution_model": {"pseudo_contexts": 1001}}, "solution_model.pseudo_contexts"),
     ({"surrogate": {"refit_every": 0}}, "surrogate.refit_every"),
     ({"surrogate": {"refit_every": 101}}, "surrogate.refit_every"),
 ])

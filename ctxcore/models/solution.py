@@ -436,10 +436,11 @@ class SolutionModel(HyperparameterBacked):
         alpha = Linv.T @ (Linv @ (Y - means).reshape(-1))
         art["weights"] = (alpha.reshape(len(X), -1) @ B).tolist()
         art["chol_inv"] = Linv.tolist()
-        art["solutions"] = self._solutions()
+        art["solutions"] = self.solution_pairs()
         return art
 
-    def _solutions(self) -> dict[str, Any]:
+    def solution_pairs(self) -> dict[str, Any]:
+        """The artifact's ``solutions``: the data ``(θ_j, z*_j)`` in actual units."""
         return {"contexts": self.contexts.from_unit(np.array(self.thetas)).tolist(),
                 "variables": self.variables.from_unit(np.array(self.zs)).tolist()}
 
@@ -474,7 +475,7 @@ class SolutionModel(HyperparameterBacked):
             "B": np.diag(s).tolist(), "noise": noise.tolist(), "mean_constant": means.tolist(),
             "y_mean": y_mean.tolist(), "y_std": y_std.tolist(), "train_x": X.tolist(),
             "weights": alpha.T.tolist(), "chol_inv": Linv.tolist(),
-            "solutions": self._solutions(),
+            "solutions": self.solution_pairs(),
         }
 
     def _export_lmc(self, *, version: int, study_id: str | None) -> dict[str, Any]:
@@ -507,5 +508,5 @@ class SolutionModel(HyperparameterBacked):
             "mean_constant": means.tolist(), "y_mean": y_mean.tolist(),
             "y_std": y_std.tolist(), "train_x": X.tolist(),
             "weights": (alpha[None] @ Bc).tolist(), "chol_inv": Linv.tolist(),
-            "solutions": self._solutions(),
+            "solutions": self.solution_pairs(),
         }

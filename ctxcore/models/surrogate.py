@@ -7,14 +7,21 @@ outcomes. Internally it models ``y = sign · J`` so that every acquisition *maxi
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-from botorch.acquisition import PosteriorMean, UpperConfidenceBound, qLogNoisyExpectedImprovement
+from botorch.acquisition import (
+    PosteriorMean,
+    UpperConfidenceBound,
+    qLogNoisyExpectedImprovement,
+)
 from botorch.acquisition.objective import GenericMCObjective
+from botorch.exceptions.warnings import OptimizationWarning
+from botorch.generation.gen import gen_candidates_scipy
 from botorch.models import ModelListGP, SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
 from botorch.optim import optimize_acqf
@@ -382,6 +389,62 @@ class Surrogate(HyperparameterBacked):
             best_p[better], best_s[better] = pos[better], s[better]
             g = best_p[np.argmax(best_s)].copy()
         return self.variables.from_unit(g)
+
+    def recommend_at(self, thetas: np.ndarray, rule: str, seed: int,
+                     constraints: Sequence[ConstraintModel] = (), delta: float = 0.05,
+                     scan: int = 1024) -> np.ndarray:
+        """The surrogate's recommended z ``(m, d_z)`` at each context of ``thetas (m, d_θ)``,
+        contexts never studied included (``solution_model.pseudo_contexts``), all at once.
+
+        ``rule="posterior_mean"``: ``argmax_z μ_o(z, θ)``, from the best of ``scan`` Sobol
+        points of the z box, then L-BFGS-B (BoTorch's ``gen_candidates_scipy``, one problem
+        per context in one batch, θ fixed per problem). ``rule="best_evaluated_mean"``: among
+        every distinct z evaluated so far (in any context), placed at θ, the one with the best
+        posterior mean, among those feasible with probability ``>= 1 - delta`` under
+        ``constraints``; when none is, the most probably feasible one (the rule of
+        :meth:`best_evaluated_mean`, over all contexts' candidates since θ has none of its
+        own).
+        """
+        thetas = np.atleast_2d(np.asarray(thetas, float))
+        t_unit = torch.tensor(self.contexts.to_unit(thetas), dtype=DTYPE)  # (m, d_θ)
+        if rule == "best_evaluated_mean":
+            cands = np.unique(np.array(self.X)[:, : self.dz], axis=0)  # (c, d_z) unit
+        elif rule == "posterior_mean":
+            cands = sobol(self.dz, scan, seed)
+        else:
+            raise ValueError(f"no recommendation rule {rule!r} at unstudied contexts")
+        m, c = len(thetas), len(cands)
+        z = torch.tensor(cands, dtype=DTYPE)
+        X = torch.cat([z.expand(m, c, self.dz), t_unit[:, None, :].expand(m, c, t_unit.shape[1])],
+                      dim=-1).reshape(m * c, -1)
+        mean = np.concatenate([marginal_posterior(self.model, chunk)[0]
+                               for chunk in X.split(8192)]).reshape(m, c)
+        if rule == "best_evaluated_mean":
+            if constraints:
+                logp = np.sum([np.concatenate([con.log_probability(chunk)
+                                               for chunk in X.split(8192)])
+                               for con in constraints], axis=0).reshape(m, c)
+                ok = logp >= np.log1p(-delta)
+                score = np.where(ok, mean, -np.inf)
+                pick = np.where(ok.any(axis=1), score.argmax(axis=1), logp.argmax(axis=1))
+            else:
+                pick = mean.argmax(axis=1)
+            return self.variables.from_unit(cands[pick])
+        # each context its own problem (BoTorch's batched L-BFGS-B), θ fixed per batch
+        start = torch.cat([z[mean.argmax(axis=1)], t_unit], dim=-1).unsqueeze(1)  # (m, 1, d)
+        fixed = {self.dz + i: t_unit[:, i] for i in range(t_unit.shape[1])}
+        with exact(), warnings.catch_warnings():
+            # an L-BFGS-B that stops "ABNORMAL" still returns its best point; kept only where
+            # it beats the scan's (below)
+            warnings.simplefilter("ignore", OptimizationWarning)
+            best, _ = gen_candidates_scipy(start, PosteriorMean(self.model), lower_bounds=0.0,
+                                           upper_bounds=1.0, fixed_features=fixed)
+        best = best.detach()[:, 0, :]
+        polished = marginal_posterior(self.model, best)[0]
+        keep = polished >= mean.max(axis=1)
+        z_unit = np.where(keep[:, None], best.numpy()[:, : self.dz],
+                          start.numpy()[:, 0, : self.dz])
+        return self.variables.clip(self.variables.from_unit(z_unit))
 
     def best_observed(self, outer: int) -> np.ndarray:
         """The observed z with the best value among the points of outer iteration ``outer``."""

@@ -1,0 +1,139 @@
+"""``solution_model.pseudo_contexts``: the served policy fitted on the surrogate's own
+recommendation at contexts never studied, besides the studied contexts' z*."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ctxcore import Box, StudySpec
+from ctxcore.driver import Observation, StudyDriver
+from ctxcore.models.surrogate import ConstraintModel, Surrogate
+from ctxcore.seeding import sobol
+from ctxcore.study import run_study
+
+VARS = Box.from_bounds([(-1, 2)], names=["z"])
+CTX = Box.from_bounds([(0, 2)], names=["t"])
+THETAS = np.linspace(0.0, 2.0, 9)[:, None]
+
+
+def fitted_surrogate(f, n: int = 40, seed: int = 0) -> Surrogate:
+    """A surrogate of ``f(z, θ)`` on ``n`` Sobol points of the (z, θ) box, fitted."""
+    s = Surrogate(VARS, CTX)
+    for u in sobol(2, n, seed):
+        z, t = VARS.from_unit(u[:1]), CTX.from_unit(u[1:])
+        s.add(z, t, float(f(z[0], t[0])), 0)
+    s.fit(seed=0)
+    return s
+
+
+def test_posterior_mean_recommendation_is_the_dense_grid_argmax():
+    """Brute force: μ_o on 3,001 z per context; the recommendation is its argmax (to the
+    grid's spacing) and no grid point has a higher mean."""
+    s = fitted_surrogate(lambda z, t: -(z - (t - 0.5)) ** 2)
+    rec = s.recommend_at(THETAS, "posterior_mean", seed=1)
+    assert rec.shape == (len(THETAS), 1)
+    grid = np.linspace(-1, 2, 3001)[:, None]
+    for theta, z in zip(THETAS, rec, strict=True):
+        mu_grid, _ = s.predict(grid, theta)
+        mu_rec, _ = s.predict(z[None, :], theta)
+        assert mu_rec[0] >= mu_grid.max() - 1e-9
+        assert abs(z[0] - grid[np.argmax(mu_grid), 0]) <= 2e-3
+    # the data's optimum z* = θ − 0.5 (clipped to the box), recovered by the surrogate
+    assert np.abs(rec[:, 0] - np.clip(THETAS[:, 0] - 0.5, -1, 2)).max() < 0.1
+
+
+def test_best_evaluated_mean_recommendation_is_feasible_and_the_brute_force_best():
+    """f = −(z − θ)², g = z with g <= 0.3: at each context the recommendation is an evaluated
+    z, feasible with probability >= 0.95, and the one with the best posterior mean among those
+    (brute force over every candidate); where nothing is feasible, the most probably feasible
+    candidate."""
+    target = fitted_surrogate(lambda z, t: -(z - t) ** 2)
+    g = Surrogate(VARS, CTX)
+    for x in target.X:
+        g.add(VARS.from_unit(x[:1]), CTX.from_unit(x[1:]), float(VARS.from_unit(x[:1])[0]), 0)
+    g.fit(seed=0)
+    con = ConstraintModel(g, "<=", 0.3)
+    rec = target.recommend_at(THETAS, "best_evaluated_mean", seed=0, constraints=[con],
+                              delta=0.05)
+    cands = np.unique(np.array(target.X)[:, :1], axis=0)
+    zs = VARS.from_unit(cands)
+    for theta, z in zip(THETAS, rec, strict=True):
+        X = torch.tensor(np.hstack([cands, np.broadcast_to(CTX.to_unit(theta), cands.shape)]))
+        prob = np.exp(con.log_probability(X))
+        mu, _ = target.predict(zs, theta)
+        ok = prob >= 0.95
+        assert ok.any()
+        assert z[0] == zs[ok][np.argmax(mu[ok]), 0]
+        assert z[0] <= 0.3 + 1e-9
+    # g >= 5 holds nowhere: the most probably feasible candidate, the largest z
+    far = ConstraintModel(g, ">=", 5.0)
+    rec = target.recommend_at(THETAS[:2], "best_evaluated_mean", seed=0, constraints=[far])
+    assert np.all(rec[:, 0] == zs.max())
+
+
+def test_unknown_rule_is_refused():
+    s = fitted_surrogate(lambda z, t: -(z - t) ** 2, n=10)
+    with pytest.raises(ValueError, match="best_observed"):
+        s.recommend_at(THETAS, "best_observed", seed=0)
+
+
+def small_spec(pseudo: int, **over) -> StudySpec:
+    d = {"name": "t", "seed": 3,
+         "objective": {"name": "synthetic.nonsmooth_reference", "simulations": 1},
+         "contexts": [{"name": "w1", "low": 1, "high": 4}, {"name": "w2", "low": 1, "high": 4}],
+         "variables": [{"name": "x", "low": 0, "high": 1}, {"name": "y", "low": 0, "high": 1}],
+         "outer": {"iterations": 3, "initial": 2}, "inner": {"iterations": 3, "initial": 3},
+         "solution_model": {"outputs": "independent", "pseudo_contexts": pseudo}}
+    for k, v in over.items():
+        d[k] = {**d[k], **v} if isinstance(v, dict) and k in d else v
+    return StudySpec.model_validate(d)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("returns", ["posterior_mean", "best_evaluated_mean"])
+def test_pseudo_contexts_change_the_policy_not_the_study(returns):
+    """Bit for bit the same requests and solutions with and without pseudo contexts; the
+    served policy is GP_s refitted on the studied z* plus the surrogate's recommendation at
+    the pseudo contexts, and its artifact still lists the studied contexts alone."""
+    inner = {"returns": returns}
+    plain = run_study(small_spec(0, inner=inner))
+    sp = small_spec(16, inner=inner)
+    res = run_study(sp)
+    assert [(e.request.z, e.request.theta) for e in res.evaluations] == \
+        [(e.request.z, e.request.theta) for e in plain.evaluations]
+    assert [(s.theta, s.z) for s in res.solutions] == [(s.theta, s.z) for s in plain.solutions]
+    art = res.policy.artifact
+    assert art["pseudo_contexts"] == 16 and "pseudo_contexts" not in plain.policy.artifact
+    assert len(art["train_x"]) == len(res.solutions) + 16
+    thetas, zs = res.policy.solutions
+    np.testing.assert_array_equal(thetas, plain.policy.solutions[0])
+    # the pseudo contexts' targets are the surrogate's recommendation there
+    box = sp.context_box
+    pseudo = box.from_unit(sp.context_distribution.from_uniform(sobol(2, 16, _pseudo_seed(sp))))
+    want = res.surrogate.recommend_at(pseudo, returns, seed=_z_seed(sp, res.policy.version))
+    train = np.array(art["train_x"])
+    np.testing.assert_allclose(train[len(res.solutions):], box.to_unit(pseudo), atol=1e-12)
+    # the fitted policy follows its targets closely where there is no conflicting data
+    assert np.abs(res.policy.predict(pseudo).mean - want).max() < 0.25
+    assert res.policy.to_json() != plain.policy.to_json()
+
+
+def _pseudo_seed(sp: StudySpec) -> int:
+    from ctxcore.seeding import derive
+    return derive(sp.seed, "pseudo")
+
+
+def _z_seed(sp: StudySpec, version: int) -> int:
+    from ctxcore.seeding import derive
+    return derive(sp.seed, "pseudo-z", version)
+
+
+@pytest.mark.timeout(300)
+def test_pseudo_context_policy_restores_exactly():
+    sp = small_spec(8)
+    res = run_study(sp)
+    obs = [Observation(e.request, e.value) for e in res.evaluations]
+    assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
+    assert StudyDriver.restore(sp, obs).policy.to_json() == res.policy.to_json()
