@@ -92,14 +92,17 @@ def small_spec(pseudo: int, **over) -> StudySpec:
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("returns", ["posterior_mean", "best_evaluated_mean"])
-def test_pseudo_contexts_change_the_policy_not_the_study(returns):
-    """Bit for bit the same requests and solutions with and without pseudo contexts; the
-    served policy is GP_s refitted on the studied z* plus the surrogate's recommendation at
-    the pseudo contexts, and its artifact still lists the studied contexts alone."""
+@pytest.mark.parametrize("returns,parallel", [
+    ("posterior_mean", {}), ("best_evaluated_mean", {}),
+    ("posterior_mean", {"contexts": 2, "inner_batch": 2, "mode": "asynchronous"})])
+def test_pseudo_contexts_change_the_policy_not_the_study(returns, parallel):
+    """Bit for bit the same requests and solutions with and without pseudo contexts (the
+    sequential and an asynchronous parallel study); the served policy is GP_s conditioned on
+    the studied z* plus the surrogate's recommendation at the pseudo contexts, and its
+    artifact still lists the studied contexts alone."""
     inner = {"returns": returns}
-    plain = run_study(small_spec(0, inner=inner))
-    sp = small_spec(16, inner=inner)
+    plain = run_study(small_spec(0, inner=inner, parallel=parallel))
+    sp = small_spec(16, inner=inner, parallel=parallel)
     res = run_study(sp)
     assert [(e.request.z, e.request.theta) for e in res.evaluations] == \
         [(e.request.z, e.request.theta) for e in plain.evaluations]
@@ -116,7 +119,8 @@ def test_pseudo_contexts_change_the_policy_not_the_study(returns):
     train = np.array(art["train_x"])
     np.testing.assert_allclose(train[len(res.solutions):], box.to_unit(pseudo), atol=1e-12)
     # the fitted policy follows its targets closely where there is no conflicting data
-    assert np.abs(res.policy.predict(pseudo).mean - want).max() < 0.25
+    # (measured 0.058, 0.001, 0.0005 in a box of width 1: GP_s's learned noise smooths them)
+    assert np.abs(res.policy.predict(pseudo).mean - want).max() < 0.1
     assert res.policy.to_json() != plain.policy.to_json()
 
 

@@ -433,12 +433,16 @@ class Surrogate(HyperparameterBacked):
         # each context its own problem (BoTorch's batched L-BFGS-B), θ fixed per batch
         start = torch.cat([z[mean.argmax(axis=1)], t_unit], dim=-1).unsqueeze(1)  # (m, 1, d)
         fixed = {self.dz + i: t_unit[:, i] for i in range(t_unit.shape[1])}
-        with exact(), warnings.catch_warnings():
-            # an L-BFGS-B that stops "ABNORMAL" still returns its best point; kept only where
-            # it beats the scan's (below)
-            warnings.simplefilter("ignore", OptimizationWarning)
+        # an L-BFGS-B that stops "ABNORMAL" still returns its best point, kept only where it
+        # beats the scan's (below); BoTorch forces that warning "always", so it is recorded
+        # here and dropped, every other warning passed on
+        with exact(), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             best, _ = gen_candidates_scipy(start, PosteriorMean(self.model), lower_bounds=0.0,
                                            upper_bounds=1.0, fixed_features=fixed)
+        for w in caught:
+            if not issubclass(w.category, OptimizationWarning):
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         best = best.detach()[:, 0, :]
         polished = marginal_posterior(self.model, best)[0]
         keep = polished >= mean.max(axis=1)
