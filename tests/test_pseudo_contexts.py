@@ -141,3 +141,19 @@ def test_pseudo_context_policy_restores_exactly():
     obs = [Observation(e.request, e.value) for e in res.evaluations]
     assert StudyDriver.restore(sp, obs, res.checkpoint).policy.to_json() == res.policy.to_json()
     assert StudyDriver.restore(sp, obs).policy.to_json() == res.policy.to_json()
+
+
+@pytest.mark.parametrize("noise", ["learned", "known"])
+def test_posterior_mean_without_variances_equals_the_posterior(noise):
+    """The mean-only formula against BoTorch's posterior (learned and known noise, outcome
+    standardized), on points off the data."""
+    from ctxcore.models.surrogate import marginal_posterior, posterior_mean
+
+    s = Surrogate(VARS, CTX, noise=noise)
+    for i, u in enumerate(sobol(2, 25, 4)):
+        z, t = VARS.from_unit(u[:1]), CTX.from_unit(u[1:])
+        s.add(z, t, float(np.sin(3 * z[0]) * t[0]), 0, yvar=0.01 * (1 + i % 3))
+    s.fit(seed=0)
+    X = torch.tensor(sobol(2, 300, 9), dtype=torch.float64)
+    want, _ = marginal_posterior(s.model, X)
+    np.testing.assert_allclose(posterior_mean(s.model, X, chunk=64), want, rtol=0, atol=1e-10)

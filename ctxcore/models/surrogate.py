@@ -167,6 +167,55 @@ def marginal_posterior(model: Any, X: torch.Tensor) -> tuple[np.ndarray, np.ndar
         return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
 
 
+def posterior_mean(model: Any, X: torch.Tensor, chunk: int = 8192) -> np.ndarray:
+    """Posterior mean ``(n,)`` of a single-output ``SingleTaskGP`` at unit rows ``X (n, d)``,
+    without the variances: ``m(X) + k(X, T) α`` with GPyTorch's ``α = (K + Σ)⁻¹(y − m)`` and
+    BoTorch's outcome transform, the formula of GPyTorch's predictive mean. Written out because
+    a posterior's mean alone costs ``O(n)`` a point, its variance ``O(n²)``: at 600 training
+    points and 76,800 rows (128 contexts × 600 candidates) 1.7 s of every 8,192 rows went to
+    variances nobody reads, and GPyTorch's ``skip_posterior_variances`` was slower still."""
+    with torch.no_grad(), exact():
+        model.posterior(X[:1])  # GPyTorch's prediction caches
+        alpha = model.prediction_strategy.mean_cache
+        T = model.train_inputs[0]
+        out = []
+        for rows in X.split(chunk):
+            mu = model.mean_module(rows) + model.covar_module(rows, T).to_dense() @ alpha
+            out.append(model.outcome_transform.untransform(mu.unsqueeze(-1))[0][:, 0])
+    return torch.cat(out).numpy()
+
+
+def _best_feasible(mean: np.ndarray, X: torch.Tensor, constraints: Sequence[Any],
+                   log_level: float, block: int = 32) -> np.ndarray:
+    """Per row of ``mean (m, c)``: the index of the candidate with the best mean among those
+    whose joint log probability of feasibility (``X (m, c, d)``: their unit rows) is
+    ``>= log_level``, else of the most probably feasible one. Exactly the brute-force rule,
+    but the probabilities (a posterior variance each, ``O(n²)``) are computed in blocks of
+    candidates in decreasing order of mean, each context dropping out at its first feasible
+    candidate: usually one block, not all ``c``."""
+    m, c = mean.shape
+    order = np.argsort(-mean, axis=1, kind="stable")  # ties: the lower index first
+    pick = np.full(m, -1)
+    best_logp = np.full(m, -np.inf)
+    best_idx = np.zeros(m, dtype=int)
+    for start in range(0, c, block):
+        todo = np.flatnonzero(pick < 0)
+        if not len(todo):
+            break
+        idx = order[todo, start:start + block]  # (t, k)
+        rows = X[torch.as_tensor(todo)[:, None], torch.as_tensor(idx)].reshape(-1, X.shape[-1])
+        logp = np.sum([con.log_probability(rows) for con in constraints], axis=0)
+        logp = logp.reshape(idx.shape)
+        ok = logp >= log_level
+        has = ok.any(axis=1)
+        pick[todo[has]] = idx[has, ok[has].argmax(axis=1)]
+        j = logp.argmax(axis=1)  # the most probably feasible so far, for the fallback
+        better = logp[np.arange(len(todo)), j] > best_logp[todo]
+        best_logp[todo[better]] = logp[better, j[better]]
+        best_idx[todo[better]] = idx[better, j[better]]
+    return np.where(pick >= 0, pick, best_idx)
+
+
 @dataclass(frozen=True)
 class ConstraintModel:
     """A constraint ``g(z, θ) <= bound`` (or ``>=``) on an outcome modelled by its own GP."""
@@ -417,18 +466,11 @@ class Surrogate(HyperparameterBacked):
         z = torch.tensor(cands, dtype=DTYPE)
         X = torch.cat([z.expand(m, c, self.dz), t_unit[:, None, :].expand(m, c, t_unit.shape[1])],
                       dim=-1).reshape(m * c, -1)
-        mean = np.concatenate([marginal_posterior(self.model, chunk)[0]
-                               for chunk in X.split(8192)]).reshape(m, c)
+        mean = posterior_mean(self.model, X).reshape(m, c)
         if rule == "best_evaluated_mean":
+            pick = mean.argmax(axis=1)
             if constraints:
-                logp = np.sum([np.concatenate([con.log_probability(chunk)
-                                               for chunk in X.split(8192)])
-                               for con in constraints], axis=0).reshape(m, c)
-                ok = logp >= np.log1p(-delta)
-                score = np.where(ok, mean, -np.inf)
-                pick = np.where(ok.any(axis=1), score.argmax(axis=1), logp.argmax(axis=1))
-            else:
-                pick = mean.argmax(axis=1)
+                pick = _best_feasible(mean, X.reshape(m, c, -1), constraints, np.log1p(-delta))
             return self.variables.from_unit(cands[pick])
         # each context its own problem (BoTorch's batched L-BFGS-B), θ fixed per batch
         start = torch.cat([z[mean.argmax(axis=1)], t_unit], dim=-1).unsqueeze(1)  # (m, 1, d)

@@ -1,0 +1,77 @@
+"""The policy of a stored study, with and without ``solution_model.pseudo_contexts``.
+
+``solution_model.pseudo_contexts`` changes the served policy and nothing else: the study asks
+bit for bit the same points (``tests/test_pseudo_contexts.py``). So the policy a study with the
+option serves is the policy of the same study's stored state restored under the spec with the
+option, and a stored CAV study (hours of simulation) gives both policies, paired by
+construction, without being run again. Each policy is written as ``policy_p{N}.json``; evaluate
+them with ``ctx evaluate --policy ...``.
+
+Run (the seed-1 ``cav.yaml`` study of docs/results/cav905-p4q2, stopped at 746 evaluations)::
+
+    mkdir -p runs/cavpseudo && gunzip -c docs/results/cav905-p4q2/s1-store.db.gz \\
+        > runs/cavpseudo/ctx.db
+    python bench/cav_pseudo_restore.py --db runs/cavpseudo/ctx.db \\
+        --spec docs/results/cav905-p4q2/spec-s1.yaml --out runs/cavpseudo --pseudo 0 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def main() -> None:
+    import sqlalchemy as sa
+    import yaml
+
+    from ctxcore import StudySpec
+    from ctxcore.driver import StudyDriver
+    from services.api.db import Database
+    from services.api.store import Store
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--db", required=True, help="the study's SQLite store (ctx run --out DIR)")
+    ap.add_argument("--spec", required=True, help="the study's spec (YAML)")
+    ap.add_argument("--out", required=True, help="directory of the policy_p{N}.json files")
+    ap.add_argument("--pseudo", type=int, nargs="+", default=[0, 128],
+                    help="values of solution_model.pseudo_contexts (0: the study's own policy)")
+    args = ap.parse_args()
+    db = Database(f"sqlite:///{Path(args.db).resolve()}")
+    try:
+        with db.engine.connect() as conn:
+            ids = conn.execute(sa.text("select id from studies")).scalars().all()
+        if len(ids) != 1:
+            sys.exit(f"{args.db} holds {len(ids)} studies; expected the one study of a ctx run")
+        obs, checkpoint = Store(db).told_observations(ids[0])
+    finally:
+        db.dispose()
+    if checkpoint is None:
+        sys.exit(f"{args.db} has no checkpoint: restore needs one (another CPU's replay differs)")
+    spec = StudySpec.model_validate(yaml.safe_load(Path(args.spec).read_text()))
+    print(f"study {ids[0]}: {len(obs)} told evaluations, {len(checkpoint['solutions'])} "
+          "contexts finished", flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for m in args.pseudo:
+        sm = spec.solution_model.model_copy(update={"pseudo_contexts": m})
+        t0 = time.perf_counter()
+        driver = StudyDriver.restore(spec.model_copy(update={"solution_model": sm}), obs,
+                                     checkpoint)
+        assert driver.policy is not None
+        text = driver.policy.to_json()
+        (out / f"policy_p{m}.json").write_text(text)
+        print(f"pseudo_contexts {m}: policy version {driver.policy.version} restored in "
+              f"{time.perf_counter() - t0:.1f} s, sha256 "
+              f"{hashlib.sha256(text.encode()).hexdigest()[:12]} -> {out}/policy_p{m}.json",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
