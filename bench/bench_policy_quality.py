@@ -90,10 +90,11 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # run again by the same code as its paired baseline (like paper_rerun)
     "lmc": {"solution_model": {"outputs": "lmc"}},
     "independent_rerun": {"solution_model": {"outputs": "independent"}},
-    # the served GP_s fitted on 128 pseudo contexts besides the studied ones (the surrogate's
-    # argmax_z μ_o there); the count fixed before any run, not tuned. The study is the paper's
-    # bit for bit (tests/test_pseudo_contexts.py), so each such study also scores the paper's
-    # policy of the same study: "pseudo_base", the paired baseline by the same code
+    # the served GP_s also conditioned on 128 pseudo contexts besides the studied ones (the
+    # surrogate's argmax_z μ_o there); the count fixed before any run, not tuned. The study
+    # is the paper's bit for bit (tests/test_pseudo_contexts.py), so each such study also
+    # scores the paper's policy of the same study: "pseudo_base", the paired baseline by the
+    # same code
     "pseudo": {"solution_model": {"pseudo_contexts": 128}},
     "pseudo_base": {},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared

@@ -305,9 +305,10 @@ class SolutionModelSpec(_Model):
     #: that a context where z* is not identifiable does not drag the policy (with constraints:
     #: the spread of the feasible optimum; needs independent outputs or one variable)
     noise: Literal["learned", "argmax_spread"] = "learned"
-    #: the served policy's GP_s is fitted on the studied contexts' z* and on this many more
-    #: contexts (quasi-random points of ``outer.context_distribution``, fixed per study), each
-    #: with the surrogate's own recommendation there by the rule of ``inner.returns``:
+    #: the served policy's GP_s is conditioned, with GP_s's own fitted hyperparameters, on the
+    #: studied contexts' z* and on this many more contexts (quasi-random points of
+    #: ``outer.context_distribution``, fixed per study), each with the surrogate's own
+    #: recommendation there by the rule of ``inner.returns``:
     #: ``argmax_z μ_o(z, θ)``, or the evaluated z (of any context) with the best posterior
     #: mean at θ, feasible with probability >= 1 - ``inner.delta``. So between the studied
     #: contexts the policy follows GP_o's optimum instead of interpolating z* (which averages

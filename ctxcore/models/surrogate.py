@@ -172,8 +172,9 @@ def posterior_mean(model: Any, X: torch.Tensor, chunk: int = 8192) -> np.ndarray
     without the variances: ``m(X) + k(X, T) α`` with GPyTorch's ``α = (K + Σ)⁻¹(y − m)`` and
     BoTorch's outcome transform, the formula of GPyTorch's predictive mean. Written out because
     a posterior's mean alone costs ``O(n)`` a point, its variance ``O(n²)``: at 600 training
-    points and 76,800 rows (128 contexts × 600 candidates) 1.7 s of every 8,192 rows went to
-    variances nobody reads, and GPyTorch's ``skip_posterior_variances`` was slower still."""
+    points :func:`marginal_posterior` took 1.7 s per 8,192 rows (mean and variance), and a
+    recommendation over 128 contexts × 600 candidates reads 76,800 rows, their variances
+    unused; GPyTorch's ``skip_posterior_variances`` took 10.8 s per 8,192 rows."""
     with torch.no_grad(), exact():
         model.posterior(X[:1])  # GPyTorch's prediction caches
         alpha = model.prediction_strategy.mean_cache
