@@ -18,5 +18,5 @@ outer: {iterations: 30, initial: 5, sampling: logdet}
 inner: {iterations: 30, initial: 5, acquisition: ucb, beta: 100.0, beta_decay: 1.0,
         returns: posterior_mean}
 surrogate: {kernel: matern32, max_points: 600, replacement: fifo, noise: learned}
-solution_model: {kernel: matern32, outputs: icm, noise: learned}
+solution_model: {kernel: matern32, outputs: icm, noise: learned, pseudo_contexts: 0}
 seed: 0
