@@ -7,6 +7,9 @@ express (docs/reliability.md): ``positive_data_acceptance`` (a spec valid by the
 can still be refused: ``low < high``, a registered objective name, ``initial <= iterations``)
 and ``allow_header_conformance`` (Starlette's 405 lists only the first route's methods for a path
 served by two routes). The dashboard's routes belong to another module and are excluded here.
+``negative_data_rejection`` also counts 413 as a rejection: a body over ``CTX_MAX_BODY_BYTES``
+(e.g. a ``POST /policy`` batch over its ``maxItems``, 1.4 MB) is refused with the documented
+413 before it is parsed, which schemathesis' default list of rejection codes leaves out.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from service_fixtures import (  # noqa: F401
 
 SCHEMATHESIS = str(Path(sys.executable).with_name("schemathesis"))
 MAX_EXAMPLES = 25
+#: schemathesis' default rejection codes for schema-invalid data, and 413 (see above)
+REJECTIONS = (400, 401, 403, 404, 405, 406, 409, 413, 415, 422, 428, 429)
 
 
 @pytest.mark.timeout(240)
@@ -40,9 +45,12 @@ def test_openapi_fuzzing_finds_nothing(tmp_path: Path, process_group) -> None:  
                                         "warning"], env, tmp_path / "serve.log"))
     base = f"http://127.0.0.1:{port}"
     wait_serving(base, tmp_path / "serve.log")
+    config = tmp_path / "schemathesis.toml"
+    config.write_text('[checks.negative_data_rejection]\nexpected-statuses = ['
+                      + ", ".join(f'"{c}"' for c in REJECTIONS) + "]\n")
     out = subprocess.run(
-        [SCHEMATHESIS, "run", f"{base}/openapi.json", "--max-examples", str(MAX_EXAMPLES),
-         "--seed", "20240601", "--workers", "1",
+        [SCHEMATHESIS, "--config-file", str(config), "run", f"{base}/openapi.json",
+         "--max-examples", str(MAX_EXAMPLES), "--seed", "20240601", "--workers", "1",
          "--exclude-checks", "positive_data_acceptance,allow_header_conformance",
          "--exclude-tag", "dashboard", "--no-color"],
         cwd=tmp_path, capture_output=True, text=True, timeout=200)
