@@ -931,15 +931,7 @@ class StudyDriver:
             self._pseudo_thetas, self.spec.inner.returns,
             seed=derive(self.spec.seed, "pseudo-z", version),
             constraints=list(self.constraints.values()), delta=self.spec.inner.delta)
-        model = SolutionModel(self.contexts, self.variables, kernel=sm.kernel,
-                              outputs=sm.outputs, noise=sm.noise, dkl_steps=sm.dkl_steps,
-                              dkl_lr=sm.dkl_lr, distribution=self.spec.context_distribution)
-        for sol in self.solutions:
-            model.add(np.array(sol.theta), np.array(sol.z))
-        for theta, z in zip(self._pseudo_thetas, zs, strict=True):
-            model.add(theta, z)
-        model.load(dict(self.solution_model.params or {}))
-        return model
+        return self.solution_model.conditioned_on(self._pseudo_thetas, zs)
 
     # -- checkpoint and restore ------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:

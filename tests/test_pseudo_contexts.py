@@ -10,7 +10,7 @@ import torch
 from ctxcore import Box, StudySpec
 from ctxcore.driver import Observation, StudyDriver
 from ctxcore.models.surrogate import ConstraintModel, Surrogate
-from ctxcore.seeding import sobol
+from ctxcore.seeding import derive, sobol
 from ctxcore.study import run_study
 
 VARS = Box.from_bounds([(-1, 2)], names=["z"])
@@ -110,8 +110,7 @@ def test_pseudo_contexts_change_the_policy_not_the_study(returns, parallel):
     art = res.policy.artifact
     assert art["pseudo_contexts"] == 16 and "pseudo_contexts" not in plain.policy.artifact
     assert len(art["train_x"]) == len(res.solutions) + 16
-    thetas, zs = res.policy.solutions
-    np.testing.assert_array_equal(thetas, plain.policy.solutions[0])
+    np.testing.assert_array_equal(res.policy.solutions[0], plain.policy.solutions[0])
     # the pseudo contexts' targets are the surrogate's recommendation there
     box = sp.context_box
     pseudo = box.from_unit(sp.context_distribution.from_uniform(sobol(2, 16, _pseudo_seed(sp))))
@@ -125,12 +124,10 @@ def test_pseudo_contexts_change_the_policy_not_the_study(returns, parallel):
 
 
 def _pseudo_seed(sp: StudySpec) -> int:
-    from ctxcore.seeding import derive
     return derive(sp.seed, "pseudo")
 
 
 def _z_seed(sp: StudySpec, version: int) -> int:
-    from ctxcore.seeding import derive
     return derive(sp.seed, "pseudo-z", version)
 
 

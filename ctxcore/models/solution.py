@@ -264,16 +264,30 @@ class SolutionModel(HyperparameterBacked):
         each z* noise variance, with ``argmax_spread``, the mean of the known ones). A GP's
         variance does not depend on the values, so log-det, trace and ipv of the copy account
         for the pending contexts exactly. No refit."""
-        other = SolutionModel(self.contexts, self.variables, kernel=self.kernel,
-                              outputs=self.outputs, noise=self.noise, dkl_steps=self.dkl_steps,
-                              dkl_lr=self.dkl_lr, distribution=self.distribution)
-        other.thetas, other.zs, other.zvars = list(self.thetas), list(self.zs), list(self.zvars)
-        other.params = self.params
+        other = self._copy()
         if thetas:
             mean, _ = self.posterior(np.array(thetas, float))
             z_var = np.mean(np.array(self.zvars), axis=0)
             for t, m in zip(thetas, mean, strict=True):
                 other.add(np.asarray(t, float), self.variables.clip(m), z_var)
+        return other
+
+    def conditioned_on(self, thetas: np.ndarray, zs: np.ndarray) -> SolutionModel:
+        """A copy with the same hyperparameters that also holds the solutions ``zs`` at
+        ``thetas`` (actual units, no noise variance of their own;
+        ``solution_model.pseudo_contexts``). No refit."""
+        other = self._copy()
+        for t, z in zip(thetas, zs, strict=True):
+            other.add(np.asarray(t, float), np.asarray(z, float))
+        return other
+
+    def _copy(self) -> SolutionModel:
+        """This model's settings, data and hyperparameters in a new one (no refit)."""
+        other = SolutionModel(self.contexts, self.variables, kernel=self.kernel,
+                              outputs=self.outputs, noise=self.noise, dkl_steps=self.dkl_steps,
+                              dkl_lr=self.dkl_lr, distribution=self.distribution)
+        other.thetas, other.zs, other.zvars = list(self.thetas), list(self.zs), list(self.zvars)
+        other.params = self.params
         return other
 
     def _data_kernel(self) -> Kernel:
