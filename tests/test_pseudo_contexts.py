@@ -141,16 +141,22 @@ def test_pseudo_context_policy_restores_exactly():
 
 
 @pytest.mark.parametrize("noise", ["learned", "known"])
-def test_posterior_mean_without_variances_equals_the_posterior(noise):
-    """The mean-only formula against BoTorch's posterior (learned and known noise, outcome
-    standardized), on points off the data."""
-    from ctxcore.models.surrogate import marginal_posterior, posterior_mean
+def test_dense_posterior_formulas_equal_the_posterior(noise):
+    """The mean-only formula and the dense mean-and-variance one against BoTorch's posterior
+    (learned and known noise, outcome standardized), on points off the data and on the
+    training points themselves (the smallest variances)."""
+    from ctxcore.models.surrogate import marginal_posterior, posterior_mean, posterior_mean_variance
 
     s = Surrogate(VARS, CTX, noise=noise)
     for i, u in enumerate(sobol(2, 25, 4)):
         z, t = VARS.from_unit(u[:1]), CTX.from_unit(u[1:])
         s.add(z, t, float(np.sin(3 * z[0]) * t[0]), 0, yvar=0.01 * (1 + i % 3))
     s.fit(seed=0)
-    X = torch.tensor(sobol(2, 300, 9), dtype=torch.float64)
-    want, _ = marginal_posterior(s.model, X)
-    np.testing.assert_allclose(posterior_mean(s.model, X, chunk=64), want, rtol=0, atol=1e-10)
+    X = torch.cat([torch.tensor(sobol(2, 300, 9), dtype=torch.float64), s.model.train_inputs[0]])
+    want_mean, want_var = marginal_posterior(s.model, X)
+    np.testing.assert_allclose(posterior_mean(s.model, X, chunk=64), want_mean, rtol=0,
+                               atol=1e-10)
+    mean, var = posterior_mean_variance(s.model, X, chunk=64)
+    np.testing.assert_allclose(mean, want_mean, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(var, want_var, rtol=1e-8, atol=1e-14)
+    assert var.min() > 0 and var[300:].max() < var[:300].max()

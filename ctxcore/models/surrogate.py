@@ -175,15 +175,49 @@ def posterior_mean(model: Any, X: torch.Tensor, chunk: int = 8192) -> np.ndarray
     points :func:`marginal_posterior` took 1.7 s per 8,192 rows (mean and variance), and a
     recommendation over 128 contexts × 600 candidates reads 76,800 rows, their variances
     unused; GPyTorch's ``skip_posterior_variances`` took 10.8 s per 8,192 rows."""
+    return _dense_posterior(model, X, chunk, variance=False)[0]
+
+
+def posterior_mean_variance(model: Any, X: torch.Tensor,
+                            chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`marginal_posterior`'s mean and variance ``(n,)`` of a single-output
+    ``SingleTaskGP``, by GPyTorch's exact predictive formulas on dense matrices: the mean as in
+    :func:`posterior_mean`, the variance ``k(x, x) − ‖k(x, T) R‖²`` with GPyTorch's cached root
+    ``R R^T = (K + Σ)⁻¹``, then BoTorch's outcome transform. Written out because the posterior
+    of ``X.unsqueeze(-2)`` (one t-batch per point, the way to get marginal variances without
+    the joint covariance) runs n small batched products: at 600 training points and 4,096
+    rows 1.4–2.1 s against 0.28–0.42 s this way (the same to 2e-13 relative), and
+    :class:`ConstraintModel` reads tens of thousands of rows per published policy with
+    ``solution_model.pseudo_contexts``."""
+    mean, var = _dense_posterior(model, X, chunk, variance=True)
+    assert var is not None
+    return mean, var
+
+
+def _dense_posterior(model: Any, X: torch.Tensor, chunk: int,
+                     variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
     with torch.no_grad(), exact():
         model.posterior(X[:1])  # GPyTorch's prediction caches
-        alpha = model.prediction_strategy.mean_cache
+        strategy = model.prediction_strategy
+        alpha = strategy.mean_cache
+        root = strategy.covar_cache if variance else None
+        if root is not None and hasattr(root, "to_dense"):
+            root = root.to_dense()
         T = model.train_inputs[0]
-        out = []
+        means, variances = [], []
         for rows in X.split(chunk):
-            mu = model.mean_module(rows) + model.covar_module(rows, T).to_dense() @ alpha
-            out.append(model.outcome_transform.untransform(mu.unsqueeze(-1))[0][:, 0])
-    return torch.cat(out).numpy()
+            k = model.covar_module(rows, T).to_dense()
+            mu = (model.mean_module(rows) + k @ alpha).unsqueeze(-1)
+            if root is None:
+                means.append(model.outcome_transform.untransform(mu)[0][:, 0])
+                continue
+            # GPyTorch's floor on a float64 variance (settings.min_variance), as its
+            # MultivariateNormal.variance applies before BoTorch's untransform
+            var = (model.covar_module(rows, diag=True) - ((k @ root) ** 2).sum(-1))
+            mu, var = model.outcome_transform.untransform(mu, var.clamp_min(1e-10).unsqueeze(-1))
+            means.append(mu[:, 0])
+            variances.append(var[:, 0])
+    return torch.cat(means).numpy(), torch.cat(variances).numpy() if variance else None
 
 
 def _best_feasible(mean: np.ndarray, X: torch.Tensor, constraints: Sequence[Any],
@@ -234,7 +268,7 @@ class ConstraintModel:
         (logs, so that points far from feasible still rank by how far)."""
         from scipy.stats import norm
 
-        mu, var = marginal_posterior(self.surrogate.model, X)
+        mu, var = posterior_mean_variance(self.surrogate.model, X)
         z = (self.bound - mu) / np.maximum(np.sqrt(var), 1e-12)
         return norm.logcdf(z if self.op == "<=" else -z)
 
