@@ -142,10 +142,13 @@ def test_pseudo_context_policy_restores_exactly():
 
 @pytest.mark.parametrize("noise", ["learned", "known"])
 def test_dense_posterior_formulas_equal_the_posterior(noise):
-    """The mean-only formula and the dense mean-and-variance one against BoTorch's posterior
-    (learned and known noise, outcome standardized), on points off the data and on the
-    training points themselves (the smallest variances)."""
-    from ctxcore.models.surrogate import marginal_posterior, posterior_mean, posterior_mean_variance
+    """The dense mean-and-variance formulas and the product-structured ones against BoTorch's
+    posterior (learned and known noise, outcome standardized, each kernel), on points off the
+    data and on the training points themselves (the smallest variances)."""
+    from ctxcore.models.surrogate import (
+        marginal_posterior,
+        posterior_mean_variance,
+    )
 
     s = Surrogate(VARS, CTX, noise=noise)
     for i, u in enumerate(sobol(2, 25, 4)):
@@ -154,9 +157,39 @@ def test_dense_posterior_formulas_equal_the_posterior(noise):
     s.fit(seed=0)
     X = torch.cat([torch.tensor(sobol(2, 300, 9), dtype=torch.float64), s.model.train_inputs[0]])
     want_mean, want_var = marginal_posterior(s.model, X)
-    np.testing.assert_allclose(posterior_mean(s.model, X, chunk=64), want_mean, rtol=0,
-                               atol=1e-10)
     mean, var = posterior_mean_variance(s.model, X, chunk=64)
     np.testing.assert_allclose(mean, want_mean, rtol=0, atol=1e-10)
     np.testing.assert_allclose(var, want_var, rtol=1e-8, atol=1e-14)
     assert var.min() > 0 and var[300:].max() < var[:300].max()
+
+
+@pytest.mark.parametrize(("kernel", "noise"), [("matern32", "known"), ("matern52", "learned"),
+                                               ("rbf", "known")])
+def test_product_posterior_at_every_pair_equals_the_posterior(kernel, noise):
+    """The product-structured posterior at every (context, candidate) pair against BoTorch's
+    posterior of the full rows, two variables and two contexts (each with its own
+    lengthscales), warped outcome; the pairs' variances also through ``mean_variance`` of
+    scattered index pairs."""
+    from ctxcore.models.surrogate import ProductPosterior, marginal_posterior
+
+    Z2 = Box.from_bounds([(-1, 2), (0, 5)], names=["a", "b"])
+    T2 = Box.from_bounds([(0, 2), (-3, 3)], names=["s", "t"])
+    s = Surrogate(Z2, T2, kernel=kernel, noise=noise, warp="bilog")
+    for i, u in enumerate(sobol(4, 40, 5)):
+        y = float(np.sin(3 * u[0]) * u[2] + np.cos(5 * u[1] * u[3]) + 3 * u[0] ** 2)
+        s.add(Z2.from_unit(u[:2]), T2.from_unit(u[2:]), y, 0, yvar=0.01 * (1 + i % 3))
+    s.fit(seed=0)
+    cands = torch.tensor(np.vstack([sobol(2, 30, 7), np.array(s.X)[:5, :2]]), dtype=torch.float64)
+    thetas = torch.tensor(np.vstack([sobol(2, 9, 8), np.array(s.X)[:2, 2:]]), dtype=torch.float64)
+    m, c = len(thetas), len(cands)
+    rows = torch.cat([cands.expand(m, c, 2), thetas[:, None, :].expand(m, c, 2)],
+                     dim=-1).reshape(m * c, 4)
+    want_mean, want_var = marginal_posterior(s.model, rows)
+    post = ProductPosterior(s.model, cands, thetas)
+    np.testing.assert_allclose(post.mean().ravel(), want_mean, rtol=0, atol=1e-10)
+    rng = np.random.default_rng(0)
+    ctx, cand = rng.integers(0, m, 50), rng.integers(0, c, 50)
+    mean, var = post.mean_variance(ctx, cand)
+    np.testing.assert_allclose(mean, want_mean[ctx * c + cand], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(var, want_var[ctx * c + cand], rtol=1e-8, atol=1e-14)
+    assert np.ptp(s.params["covar_module.base_kernel.kernels.0.raw_lengthscale"]) > 0

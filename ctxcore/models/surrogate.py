@@ -8,7 +8,7 @@ outcomes. Internally it models ``y = sign · J`` so that every acquisition *maxi
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,67 +167,101 @@ def marginal_posterior(model: Any, X: torch.Tensor) -> tuple[np.ndarray, np.ndar
         return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
 
 
-def posterior_mean(model: Any, X: torch.Tensor, chunk: int = 8192) -> np.ndarray:
-    """Posterior mean ``(n,)`` of a single-output ``SingleTaskGP`` at unit rows ``X (n, d)``,
-    without the variances: ``m(X) + k(X, T) α`` with GPyTorch's ``α = (K + Σ)⁻¹(y − m)`` and
-    BoTorch's outcome transform, the formula of GPyTorch's predictive mean. Written out because
-    a posterior's mean alone costs ``O(n)`` a point, its variance ``O(n²)``: at 600 training
-    points :func:`marginal_posterior` took 1.7 s per 8,192 rows (mean and variance), and a
-    recommendation over 128 contexts × 600 candidates reads 76,800 rows, their variances
-    unused; GPyTorch's ``skip_posterior_variances`` took 10.8 s per 8,192 rows."""
-    return _dense_posterior(model, X, chunk, variance=False)[0]
-
-
 def posterior_mean_variance(model: Any, X: torch.Tensor,
                             chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """:func:`marginal_posterior`'s mean and variance ``(n,)`` of a single-output
-    ``SingleTaskGP``, by GPyTorch's exact predictive formulas on dense matrices: the mean as in
-    :func:`posterior_mean`, the variance ``k(x, x) − ‖k(x, T) R‖²`` with GPyTorch's cached root
-    ``R R^T = (K + Σ)⁻¹``, then BoTorch's outcome transform. Written out because the posterior
-    of ``X.unsqueeze(-2)`` (one t-batch per point, the way to get marginal variances without
-    the joint covariance) runs n small batched products: at 600 training points and 4,096
-    rows 1.4–2.1 s against 0.28–0.42 s this way (the same to 2e-13 relative), and
-    :class:`ConstraintModel` reads tens of thousands of rows per published policy with
-    ``solution_model.pseudo_contexts``."""
-    mean, var = _dense_posterior(model, X, chunk, variance=True)
-    assert var is not None
-    return mean, var
-
-
-def _dense_posterior(model: Any, X: torch.Tensor, chunk: int,
-                     variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    ``SingleTaskGP``, by GPyTorch's exact predictive formulas on dense matrices: the mean
+    ``m(x) + k(x, T) α`` with GPyTorch's ``α = (K + Σ)⁻¹(y − m)``, the variance
+    ``k(x, x) − ‖k(x, T) R‖²`` with its cached root ``R R^T = (K + Σ)⁻¹``, then BoTorch's outcome
+    transform. Written out because the posterior of ``X.unsqueeze(-2)`` (one t-batch per point,
+    the way to get marginal variances without the joint covariance) runs n small batched
+    products: at 600 training points and 4,096 rows 1.4–2.1 s against 0.28–0.42 s this way
+    (the same to 2e-13 relative)."""
     with torch.no_grad(), exact():
         model.posterior(X[:1])  # GPyTorch's prediction caches
         strategy = model.prediction_strategy
         alpha = strategy.mean_cache
-        root = strategy.covar_cache if variance else None
-        if root is not None and hasattr(root, "to_dense"):
-            root = root.to_dense()
+        root = strategy.covar_cache
+        root = root.to_dense() if hasattr(root, "to_dense") else root
         T = model.train_inputs[0]
         means, variances = [], []
         for rows in X.split(chunk):
             k = model.covar_module(rows, T).to_dense()
             mu = (model.mean_module(rows) + k @ alpha).unsqueeze(-1)
-            if root is None:
-                means.append(model.outcome_transform.untransform(mu)[0][:, 0])
-                continue
             # GPyTorch's floor on a float64 variance (settings.min_variance), as its
             # MultivariateNormal.variance applies before BoTorch's untransform
             var = (model.covar_module(rows, diag=True) - ((k @ root) ** 2).sum(-1))
             mu, var = model.outcome_transform.untransform(mu, var.clamp_min(1e-10).unsqueeze(-1))
             means.append(mu[:, 0])
             variances.append(var[:, 0])
-    return torch.cat(means).numpy(), torch.cat(variances).numpy() if variance else None
+    return torch.cat(means).numpy(), torch.cat(variances).numpy()
 
 
-def _best_feasible(mean: np.ndarray, X: torch.Tensor, constraints: Sequence[Any],
+class ProductPosterior:
+    """The posterior of a ``GP_o``-shaped ``SingleTaskGP`` (kernel ``s² κ_z κ_θ`` on inputs
+    ``[z, θ]``, constant mean) at every pair of ``m`` contexts ``T (m, d_θ)`` and ``c``
+    candidates ``Z (c, d_z)``, unit rows, by the kernel's product structure: a pair's kernel
+    row against the training points is ``s² κ_z(z_i, ·) ⊙ κ_θ(θ_m, ·)``, so the ``c × n`` and
+    ``m × n`` factors are evaluated once instead of ``m c × n`` entries, and every pair's mean
+    is one ``(m × n)(n × c)`` product. GPyTorch's exact predictive formulas otherwise (as
+    :func:`posterior_mean_variance`). Written out because no library evaluates a product
+    kernel's posterior on a grid of pairs: at 128 contexts × 600 candidates × 600 training
+    points the kernel entries were 70 % of a published policy's recommendation.
+    """
+
+    def __init__(self, model: Any, Z: torch.Tensor, T: torch.Tensor) -> None:
+        cov = model.covar_module
+        kernels = getattr(getattr(cov, "base_kernel", None), "kernels", ())
+        if len(kernels) != 2:
+            raise TypeError("ProductPosterior needs GP_o's kernel s² κ_z(z) κ_θ(θ)")
+        dz, dt = Z.shape[-1], T.shape[-1]
+        self.model = model
+        with torch.no_grad(), exact():
+            model.posterior(torch.cat([Z[:1], T[:1]], dim=-1))  # GPyTorch's prediction caches
+            strategy = model.prediction_strategy
+            self.alpha = strategy.mean_cache
+            root = strategy.covar_cache
+            self.root = root.to_dense() if hasattr(root, "to_dense") else root
+            train = model.train_inputs[0]
+            k_z, k_t = kernels  # active dims: z's, then θ's, of the full row
+            Zf = torch.cat([Z, torch.zeros(len(Z), dt, dtype=Z.dtype)], dim=-1)
+            Tf = torch.cat([torch.zeros(len(T), dz, dtype=T.dtype), T], dim=-1)
+            s2 = cov.outputscale
+            self.Kz = k_z(Zf, train).to_dense()  # (c, n)
+            self.Kt = s2 * k_t(Tf, train).to_dense()  # (m, n), the scale folded in
+            self.prior = s2 * torch.outer(k_t(Tf, diag=True), k_z(Zf, diag=True))  # (m, c)
+            self.const = model.mean_module(train[:1])[0]
+
+    def mean(self) -> np.ndarray:
+        """The posterior mean ``(m, c)`` at every pair."""
+        with torch.no_grad():
+            mu = self.const + (self.Kt * self.alpha) @ self.Kz.T
+            out = self.model.outcome_transform.untransform(mu.reshape(-1, 1))[0]
+        return out.reshape(mu.shape).numpy()
+
+    def mean_variance(self, ctx: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The posterior mean and variance ``(r,)`` of the pairs ``(ctx[k], cand[k])``."""
+        ci, zi = torch.as_tensor(ctx), torch.as_tensor(cand)
+        with torch.no_grad():
+            k = self.Kt[ci] * self.Kz[zi]  # (r, n)
+            mu = self.const + k @ self.alpha
+            # GPyTorch's floor on a float64 variance (settings.min_variance), as its
+            # MultivariateNormal.variance applies before BoTorch's untransform
+            var = (self.prior[ci, zi] - ((k @ self.root) ** 2).sum(-1)).clamp_min(1e-10)
+            mu, var = self.model.outcome_transform.untransform(mu.unsqueeze(-1),
+                                                               var.unsqueeze(-1))
+        return mu[:, 0].numpy(), var[:, 0].numpy()
+
+
+def _best_feasible(mean: np.ndarray, log_probability: Callable[[np.ndarray, np.ndarray],
+                                                               np.ndarray],
                    log_level: float, block: int = 32) -> np.ndarray:
     """Per row of ``mean (m, c)``: the index of the candidate with the best mean among those
-    whose joint log probability of feasibility (``X (m, c, d)``: their unit rows) is
-    ``>= log_level``, else of the most probably feasible one. Exactly the brute-force rule,
-    but the probabilities (a posterior variance each, ``O(n²)``) are computed in blocks of
-    candidates in decreasing order of mean, each context dropping out at its first feasible
-    candidate: usually one block, not all ``c``."""
+    whose joint log probability of feasibility (``log_probability(contexts, candidates)`` of
+    index pairs) is ``>= log_level``, else of the most probably feasible one. Exactly the
+    brute-force rule, but the probabilities (a posterior variance each, ``O(n²)``) are
+    computed in blocks of candidates in decreasing order of mean, each context dropping out at
+    its first feasible candidate: usually one block, not all ``c``."""
     m, c = mean.shape
     order = np.argsort(-mean, axis=1, kind="stable")  # ties: the lower index first
     pick = np.full(m, -1)
@@ -238,9 +272,8 @@ def _best_feasible(mean: np.ndarray, X: torch.Tensor, constraints: Sequence[Any]
         if not len(todo):
             break
         idx = order[todo, start:start + block]  # (t, k)
-        rows = X[torch.as_tensor(todo)[:, None], torch.as_tensor(idx)].reshape(-1, X.shape[-1])
-        logp = np.sum([con.log_probability(rows) for con in constraints], axis=0)
-        logp = logp.reshape(idx.shape)
+        ctx = np.broadcast_to(todo[:, None], idx.shape)
+        logp = log_probability(ctx.ravel(), idx.ravel()).reshape(idx.shape)
         ok = logp >= log_level
         has = ok.any(axis=1)
         pick[todo[has]] = idx[has, ok[has].argmax(axis=1)]
@@ -266,9 +299,12 @@ class ConstraintModel:
     def log_probability(self, X: torch.Tensor) -> np.ndarray:
         """``log P(g(x) op bound)`` under the GP's posterior of the outcome's mean at unit rows
         (logs, so that points far from feasible still rank by how far)."""
+        return self.log_probability_of(*posterior_mean_variance(self.surrogate.model, X))
+
+    def log_probability_of(self, mu: np.ndarray, var: np.ndarray) -> np.ndarray:
+        """:meth:`log_probability` from the outcome GP's posterior mean and variance."""
         from scipy.stats import norm
 
-        mu, var = posterior_mean_variance(self.surrogate.model, X)
         z = (self.bound - mu) / np.maximum(np.sqrt(var), 1e-12)
         return norm.logcdf(z if self.op == "<=" else -z)
 
@@ -497,15 +533,19 @@ class Surrogate(HyperparameterBacked):
             cands = sobol(self.dz, scan, seed)
         else:
             raise ValueError(f"no recommendation rule {rule!r} at unstudied contexts")
-        m, c = len(thetas), len(cands)
         z = torch.tensor(cands, dtype=DTYPE)
-        X = torch.cat([z.expand(m, c, self.dz), t_unit[:, None, :].expand(m, c, t_unit.shape[1])],
-                      dim=-1).reshape(m * c, -1)
-        mean = posterior_mean(self.model, X).reshape(m, c)
+        mean = ProductPosterior(self.model, z, t_unit).mean()  # (m, c)
         if rule == "best_evaluated_mean":
             pick = mean.argmax(axis=1)
             if constraints:
-                pick = _best_feasible(mean, X.reshape(m, c, -1), constraints, np.log1p(-delta))
+                posts = [(con, ProductPosterior(con.surrogate.model, z, t_unit))
+                         for con in constraints]
+
+                def log_probability(ctx: np.ndarray, cand: np.ndarray) -> np.ndarray:
+                    return np.sum([con.log_probability_of(*post.mean_variance(ctx, cand))
+                                   for con, post in posts], axis=0)
+
+                pick = _best_feasible(mean, log_probability, np.log1p(-delta))
             return self.variables.from_unit(cands[pick])
         # each context its own problem (BoTorch's batched L-BFGS-B), θ fixed per batch
         start = torch.cat([z[mean.argmax(axis=1)], t_unit], dim=-1).unsqueeze(1)  # (m, 1, d)
