@@ -23,6 +23,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite refit_lag   # surrogate.refit_lag: 1
     python bench/bench_policy_quality.py run --suite lmc         # solution_model.outputs: lmc
     python bench/bench_policy_quality.py run --suite pseudo      # solution_model.pseudo_contexts
+    python bench/bench_policy_quality.py run --suite pseudo_large  # the same at 20 x 10
     python bench/bench_policy_quality.py report
 """
 
@@ -130,6 +131,7 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
             for c in ("lmc", "independent_rerun")],
     # GP_s on pseudo contexts, on every objective (each task records "pseudo_base" too)
     "pseudo": [(o, "10x8", "pseudo") for o in OBJECTIVES],
+    "pseudo_large": [(o, "20x10", "pseudo") for o in OBJECTIVES],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
               for c in ("paper", "independent", "qlognei")],
@@ -264,17 +266,18 @@ def _wins(c: dict[str, Any] | None) -> str:
 
 
 def _paired_section(rows: list[dict[str, Any]], config: str, against: str, a: str, b: str,
-                    title: str) -> list[str]:
-    """A report section: ``config`` (labelled ``a``) against ``against`` (``b``) at 10x8, paired
-    by seed, on every objective ``against`` was run on; no lines when there is none."""
-    objs = sorted({r["objective"] for r in rows if r["config"] == against},
-                  key=OBJECTIVES.index)
+                    title: str, budget: str = "10x8") -> list[str]:
+    """A report section: ``config`` (labelled ``a``) against ``against`` (``b``) at ``budget``,
+    paired by seed, on every objective ``against`` was run on there; no lines when there is
+    none."""
+    objs = sorted({r["objective"] for r in rows
+                   if r["config"] == against and r["budget"] == budget}, key=OBJECTIVES.index)
     lines = ["", f"## {title}", "", f"| objective | seeds | nregret {a} | nregret {b} | p | "
              f"ratio {a} / {b} | {a} better on | error {a} / {b} | p |",
              "|---|---|---|---|---|---|---|---|---|"]
     for o in objs:  # compare() keeps the rows of the budget
-        cn = compare(rows, o, "10x8", config, against, "mean_normalized_regret")
-        ce = compare(rows, o, "10x8", config, against, "mean_error")
+        cn = compare(rows, o, budget, config, against, "mean_normalized_regret")
+        ce = compare(rows, o, budget, config, against, "mean_error")
         if not cn or not ce:
             continue
         lines.append(
@@ -373,6 +376,9 @@ def cmd_report() -> None:
             ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 10x8: "
              "`pseudo` against the paper's policy of the same studies (`pseudo_base`)")):
         lines += _paired_section(rows, config, against, a, b, title)
+    lines += _paired_section(rows, "pseudo", "pseudo_base", "pseudo", "paper",
+                             "GP_s on 128 pseudo contexts at 20x10: `pseudo` against the paper's "
+                             "policy of the same studies (`pseudo_base`)", budget="20x10")
     info = machine_info()
     cpu = info.get("cpu", info["processor"])
     lines += ["", f"Report written on: {cpu}, {info['cores']} cores; "
