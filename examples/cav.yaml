@@ -14,6 +14,15 @@
 # normal quantile (aggregate: quantile, level: 0.001; 1.8 % unsafe on the validation list: the
 # closest approach is far from normal, with a point mass at the radius where the MPC's
 # constraint is active).
+# The served policy is GP_s conditioned also on the surrogate's feasible recommendation at 128
+# quasi-random contexts never studied (solution_model.pseudo_contexts; 128 fixed before any
+# run; the study asks the same points either way): between the studied contexts it follows
+# the evaluated design that is probably safe there instead of interpolating z*. On the
+# validation list it had 0 unsafe runs of 6,000 over six study states against 49 for the
+# studies' own policies; on the 10,000-scenario test list at this budget (905 evaluations,
+# seeds 1 and 2 from scratch) 0 and 2 unsafe (Wilson upper 0.038 % and 0.073 %) at 12.82 and
+# 12.53 s, against 4 and 157 unsafe at 11.96 and 10.16 s without (docs/results.md,
+# "pseudo_contexts in examples/cav.yaml"). It costs travel time: the 11.6 s goal is missed.
 name: cav-constrained
 objective:
   name: cav_intersection
@@ -37,5 +46,5 @@ outer: {iterations: 30, initial: 5, sampling: logdet}
 inner: {iterations: 30, initial: 5, acquisition: qlognei, returns: best_evaluated_mean,
         delta: 0.05}
 surrogate: {kernel: matern32, max_points: 600, replacement: fifo, noise: known}
-solution_model: {kernel: matern32, outputs: independent}
+solution_model: {kernel: matern32, outputs: independent, pseudo_contexts: 128}
 seed: 0

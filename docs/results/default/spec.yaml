@@ -1,4 +1,4 @@
-name: cav-constrained-s1
+name: cav-constrained-s2-pseudo
 objective:
   name: cav_intersection
   params: {}
@@ -30,11 +30,11 @@ variables:
   low: -2
   high: 2
 outer:
-  iterations: 15
+  iterations: 30
   initial: 5
   sampling: logdet
 inner:
-  iterations: 10
+  iterations: 30
   initial: 5
   acquisition: qlognei
   returns: best_evaluated_mean
@@ -47,4 +47,8 @@ surrogate:
 solution_model:
   kernel: matern32
   outputs: independent
-seed: 1
+  pseudo_contexts: 128
+seed: 2
+parallel:
+  contexts: 4
+  inner_batch: 2
