@@ -20,9 +20,10 @@
 # the evaluated design that is probably safe there instead of interpolating z*. On the
 # validation list it had 0 unsafe runs of 6,000 over six study states against 49 for the
 # studies' own policies; on the 10,000-scenario test list at this budget (905 evaluations,
-# seeds 1 and 2 from scratch) 0 and 2 unsafe (Wilson upper 0.038 % and 0.073 %) at 12.82 and
-# 12.53 s, against 4 and 157 unsafe at 11.96 and 10.16 s without (docs/results.md,
-# "pseudo_contexts in examples/cav.yaml"). It costs travel time: the 11.6 s goal is missed.
+# seeds 1 and 2, run with parallel: {contexts: 4, inner_batch: 2}) 0 and 2 unsafe (Wilson
+# upper 0.038 % and 0.073 %) at 12.82 and 12.53 s, against 4 and 157 unsafe at 11.96 and
+# 10.16 s without (docs/results.md, "pseudo_contexts: 128 in examples/cav.yaml"). It costs
+# travel time: the 11.6 s goal is missed.
 name: cav-constrained
 objective:
   name: cav_intersection
