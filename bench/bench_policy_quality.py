@@ -24,6 +24,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite lmc         # solution_model.outputs: lmc
     python bench/bench_policy_quality.py run --suite pseudo      # solution_model.pseudo_contexts
     python bench/bench_policy_quality.py run --suite pseudo_large  # the same at 20 x 10
+    # --objective synthetic.context4 (repeatable): only the tasks on those objectives
     python bench/bench_policy_quality.py report
 """
 
@@ -200,10 +201,11 @@ def load() -> list[dict[str, Any]]:
     return [json.loads(line) for line in JSONL.read_text().splitlines() if line.strip()]
 
 
-def cmd_run(suites: list[str], seeds: list[int], shard: str) -> None:
+def cmd_run(suites: list[str], seeds: list[int], shard: str,
+            objectives: list[str] | None = None) -> None:
     done = {(r["objective"], r["budget"], r["config"], r["seed"]) for r in load()}
     todo = [(o, b, c, s) for suite in suites for (o, b, c) in SUITES[suite] for s in seeds
-            if (o, b, c, s) not in done]
+            if (o, b, c, s) not in done and (not objectives or o in objectives)]
     k, n = (int(x) for x in shard.split("/"))
     todo = todo[k::n]  # shard k of n: several processes share the list, each line once
     print(f"{len(todo)} tasks to run ({len(done)} already in {JSONL.name})", flush=True)
@@ -396,10 +398,12 @@ def main() -> None:
     r.add_argument("--suite", action="append", choices=list(SUITES), required=True)
     r.add_argument("--seeds", type=int, nargs="*", default=SEEDS)
     r.add_argument("--shard", default="0/1", help="K/N: run every N-th task from the K-th")
+    r.add_argument("--objective", action="append", choices=OBJECTIVES,
+                   help="only the suites' tasks on this objective (repeatable; default all)")
     sub.add_parser("report", help="write docs/policy-quality.md")
     args = ap.parse_args()
     if args.cmd == "run":
-        cmd_run(args.suite, args.seeds, args.shard)
+        cmd_run(args.suite, args.seeds, args.shard, args.objective)
     else:
         cmd_report()
 
