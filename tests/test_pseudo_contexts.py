@@ -142,9 +142,9 @@ def test_pseudo_context_policy_restores_exactly():
 
 @pytest.mark.parametrize("noise", ["learned", "known"])
 def test_dense_posterior_formulas_equal_the_posterior(noise):
-    """The dense mean-and-variance formulas and the product-structured ones against BoTorch's
-    posterior (learned and known noise, outcome standardized, each kernel), on points off the
-    data and on the training points themselves (the smallest variances)."""
+    """The dense mean-and-variance formulas against BoTorch's posterior (learned and known
+    noise, outcome standardized), on points off the data and on the training points themselves
+    (the smallest variances)."""
     from ctxcore.models.surrogate import (
         marginal_posterior,
         posterior_mean_variance,
