@@ -167,33 +167,47 @@ def marginal_posterior(model: Any, X: torch.Tensor) -> tuple[np.ndarray, np.ndar
         return post.mean.numpy()[:, 0, 0], post.variance.numpy()[:, 0, 0]
 
 
+def _prediction_caches(model: Any, row: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GPyTorch's exact prediction caches of a ``SingleTaskGP`` (built by one posterior at
+    ``row``): ``α = (K + Σ)⁻¹(y − m)`` and a dense root ``R`` with ``R R^T = (K + Σ)⁻¹``."""
+    model.posterior(row)
+    strategy = model.prediction_strategy
+    root = strategy.covar_cache
+    return strategy.mean_cache, root.to_dense() if hasattr(root, "to_dense") else root
+
+
+def _posterior_from_kernel_rows(model: Any, k: torch.Tensor, prior_mean: torch.Tensor,
+                                prior_var: torch.Tensor, alpha: torch.Tensor,
+                                root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GPyTorch's exact predictive mean ``m(x) + k(x, T) α`` and variance
+    ``k(x, x) − ‖k(x, T) R‖²`` ``(r,)`` from the kernel rows ``k (r, n)`` against the training
+    points, then BoTorch's outcome transform."""
+    mu = (prior_mean + k @ alpha).unsqueeze(-1)
+    # GPyTorch's floor on a float64 variance (settings.min_variance), as its
+    # MultivariateNormal.variance applies before BoTorch's untransform
+    var = (prior_var - ((k @ root) ** 2).sum(-1)).clamp_min(1e-10)
+    mu, var = model.outcome_transform.untransform(mu, var.unsqueeze(-1))
+    return mu[:, 0], var[:, 0]
+
+
 def posterior_mean_variance(model: Any, X: torch.Tensor,
                             chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """:func:`marginal_posterior`'s mean and variance ``(n,)`` of a single-output
-    ``SingleTaskGP``, by GPyTorch's exact predictive formulas on dense matrices: the mean
-    ``m(x) + k(x, T) α`` with GPyTorch's ``α = (K + Σ)⁻¹(y − m)``, the variance
-    ``k(x, x) − ‖k(x, T) R‖²`` with its cached root ``R R^T = (K + Σ)⁻¹``, then BoTorch's outcome
-    transform. Written out because the posterior of ``X.unsqueeze(-2)`` (one t-batch per point,
-    the way to get marginal variances without the joint covariance) runs n small batched
-    products: at 600 training points and 4,096 rows 1.4–2.1 s against 0.28–0.42 s this way
-    (the same to 2e-13 relative)."""
+    ``SingleTaskGP``, by GPyTorch's exact predictive formulas on dense matrices
+    (:func:`_posterior_from_kernel_rows`). Written out because the posterior of
+    ``X.unsqueeze(-2)`` (one t-batch per point, the way to get marginal variances without the
+    joint covariance) runs n small batched products: at 600 training points and 4,096 rows
+    1.4–2.1 s against 0.28–0.42 s this way (the same to 2e-13 relative)."""
     with torch.no_grad(), exact():
-        model.posterior(X[:1])  # GPyTorch's prediction caches
-        strategy = model.prediction_strategy
-        alpha = strategy.mean_cache
-        root = strategy.covar_cache
-        root = root.to_dense() if hasattr(root, "to_dense") else root
+        alpha, root = _prediction_caches(model, X[:1])
         T = model.train_inputs[0]
         means, variances = [], []
         for rows in X.split(chunk):
-            k = model.covar_module(rows, T).to_dense()
-            mu = (model.mean_module(rows) + k @ alpha).unsqueeze(-1)
-            # GPyTorch's floor on a float64 variance (settings.min_variance), as its
-            # MultivariateNormal.variance applies before BoTorch's untransform
-            var = (model.covar_module(rows, diag=True) - ((k @ root) ** 2).sum(-1))
-            mu, var = model.outcome_transform.untransform(mu, var.clamp_min(1e-10).unsqueeze(-1))
-            means.append(mu[:, 0])
-            variances.append(var[:, 0])
+            mu, var = _posterior_from_kernel_rows(
+                model, model.covar_module(rows, T).to_dense(), model.mean_module(rows),
+                model.covar_module(rows, diag=True), alpha, root)
+            means.append(mu)
+            variances.append(var)
     return torch.cat(means).numpy(), torch.cat(variances).numpy()
 
 
@@ -203,8 +217,8 @@ class ProductPosterior:
     candidates ``Z (c, d_z)``, unit rows, by the kernel's product structure: a pair's kernel
     row against the training points is ``s² κ_z(z_i, ·) ⊙ κ_θ(θ_m, ·)``, so the ``c × n`` and
     ``m × n`` factors are evaluated once instead of ``m c × n`` entries, and every pair's mean
-    is one ``(m × n)(n × c)`` product. GPyTorch's exact predictive formulas otherwise (as
-    :func:`posterior_mean_variance`). Written out because no library evaluates a product
+    is one ``(m × n)(n × c)`` product. GPyTorch's exact predictive formulas otherwise
+    (:func:`_posterior_from_kernel_rows`). Written out because no library evaluates a product
     kernel's posterior on a grid of pairs: at 128 contexts × 600 candidates × 600 training
     points the kernel entries were 70 % of a published policy's recommendation.
     """
@@ -217,19 +231,15 @@ class ProductPosterior:
         dz, dt = Z.shape[-1], T.shape[-1]
         self.model = model
         with torch.no_grad(), exact():
-            model.posterior(torch.cat([Z[:1], T[:1]], dim=-1))  # GPyTorch's prediction caches
-            strategy = model.prediction_strategy
-            self.alpha = strategy.mean_cache
-            root = strategy.covar_cache
-            self.root = root.to_dense() if hasattr(root, "to_dense") else root
+            self.alpha, self.root = _prediction_caches(model, torch.cat([Z[:1], T[:1]], dim=-1))
             train = model.train_inputs[0]
             k_z, k_t = kernels  # active dims: z's, then θ's, of the full row
             Zf = torch.cat([Z, torch.zeros(len(Z), dt, dtype=Z.dtype)], dim=-1)
             Tf = torch.cat([torch.zeros(len(T), dz, dtype=T.dtype), T], dim=-1)
-            s2 = cov.outputscale
+            self.s2 = cov.outputscale
             self.Kz = k_z(Zf, train).to_dense()  # (c, n)
-            self.Kt = s2 * k_t(Tf, train).to_dense()  # (m, n), the scale folded in
-            self.prior = s2 * torch.outer(k_t(Tf, diag=True), k_z(Zf, diag=True))  # (m, c)
+            self.Kt = self.s2 * k_t(Tf, train).to_dense()  # (m, n), the scale folded in
+            self.diag_z, self.diag_t = k_z(Zf, diag=True), k_t(Tf, diag=True)  # (c,), (m,)
             self.const = model.mean_module(train[:1])[0]
 
     def mean(self) -> np.ndarray:
@@ -243,14 +253,10 @@ class ProductPosterior:
         """The posterior mean and variance ``(r,)`` of the pairs ``(ctx[k], cand[k])``."""
         ci, zi = torch.as_tensor(ctx), torch.as_tensor(cand)
         with torch.no_grad():
-            k = self.Kt[ci] * self.Kz[zi]  # (r, n)
-            mu = self.const + k @ self.alpha
-            # GPyTorch's floor on a float64 variance (settings.min_variance), as its
-            # MultivariateNormal.variance applies before BoTorch's untransform
-            var = (self.prior[ci, zi] - ((k @ self.root) ** 2).sum(-1)).clamp_min(1e-10)
-            mu, var = self.model.outcome_transform.untransform(mu.unsqueeze(-1),
-                                                               var.unsqueeze(-1))
-        return mu[:, 0].numpy(), var[:, 0].numpy()
+            mu, var = _posterior_from_kernel_rows(
+                self.model, self.Kt[ci] * self.Kz[zi], self.const,
+                self.s2 * (self.diag_t[ci] * self.diag_z[zi]), self.alpha, self.root)
+        return mu.numpy(), var.numpy()
 
 
 def _best_feasible(mean: np.ndarray, log_probability: Callable[[np.ndarray, np.ndarray],
