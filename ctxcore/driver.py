@@ -930,7 +930,8 @@ class StudyDriver:
         zs = self.surrogate.recommend_at(
             self._pseudo_thetas, self.spec.inner.returns,
             seed=derive(self.spec.seed, "pseudo-z", version),
-            constraints=list(self.constraints.values()), delta=self.spec.inner.delta)
+            constraints=list(self.constraints.values()),
+            delta=self.spec.inner.delta if sm.pseudo_delta is None else sm.pseudo_delta)
         return self.solution_model.conditioned_on(self._pseudo_thetas, zs)
 
     # -- checkpoint and restore ------------------------------------------------------------

@@ -316,6 +316,11 @@ class SolutionModelSpec(_Model):
     #: studied contexts alone: the study asks the same points; only the policy changes.
     #: 0 (the default): the paper's GP_s on the studied contexts
     pseudo_contexts: Annotated[int, Field(ge=0, le=MAX_PSEUDO_CONTEXTS)] = 0
+    #: with constraints, the pseudo contexts' z is feasible with probability >= 1 - this
+    #: (``None``: ``inner.delta``). A policy-only setting like ``pseudo_contexts``: far from
+    #: the studied contexts the constraint GPs are uncertain, so the same delta picks more
+    #: conservative designs there than at the studied contexts
+    pseudo_delta: Annotated[float | None, Field(gt=0, lt=1, allow_inf_nan=False)] = None
     dkl_steps: Annotated[int, Field(ge=1, le=20_000)] = 300
     dkl_lr: Annotated[float, Field(gt=0, le=1.0)] = 0.01
 
@@ -399,6 +404,10 @@ class StudySpec(_Model):
             raise ValueError("solution_model.pseudo_contexts does not go with noise "
                              "'argmax_spread' (the pseudo contexts' z has no spread): use "
                              "noise 'learned' or pseudo_contexts 0")
+        if sm.pseudo_delta is not None and not (sm.pseudo_contexts and self.objective.constraints):
+            raise ValueError("solution_model.pseudo_delta is the feasibility level of the "
+                             "pseudo contexts' z: it needs solution_model.pseudo_contexts > 0 "
+                             "and objective.constraints; remove it or set both")
         if sm.pseudo_contexts and self.inner.returns == "best_observed":
             raise ValueError("solution_model.pseudo_contexts needs inner.returns "
                              "'posterior_mean' or 'best_evaluated_mean' (a context never "

@@ -538,6 +538,11 @@ def test_ipv_and_logdet_differ_from_trace_with_independent_outputs():
      "solution_model.pseudo_contexts"),
     ({"solution_model": {"pseudo_contexts": -1}}, "solution_model.pseudo_contexts"),
     ({"solution_model": {"pseudo_contexts": 1001}}, "solution_model.pseudo_contexts"),
+    ({"solution_model": {"pseudo_delta": 0.2}}, "solution_model.pseudo_delta"),
+    ({"solution_model": {"pseudo_contexts": 8, "pseudo_delta": 0.2}},
+     "solution_model.pseudo_delta"),
+    ({"solution_model": {"pseudo_contexts": 8, "pseudo_delta": 1.0}},
+     "solution_model.pseudo_delta"),
     ({"surrogate": {"refit_every": 0}}, "surrogate.refit_every"),
     ({"surrogate": {"refit_every": 101}}, "surrogate.refit_every"),
 ])

@@ -193,3 +193,42 @@ def test_product_posterior_at_every_pair_equals_the_posterior(kernel, noise):
     np.testing.assert_allclose(mean, want_mean[ctx * c + cand], rtol=0, atol=1e-10)
     np.testing.assert_allclose(var, want_var[ctx * c + cand], rtol=1e-8, atol=1e-14)
     assert np.ptp(s.params["covar_module.base_kernel.kernels.0.raw_lengthscale"]) > 0
+
+
+@pytest.mark.timeout(300)
+def test_pseudo_delta_sets_the_pseudo_contexts_feasibility_level():
+    """``solution_model.pseudo_delta``: the pseudo contexts' z is the surrogate's feasible
+    recommendation at that level (not ``inner.delta``'s), the studied contexts' z* are the
+    study's own, and, a policy-only setting, it restores from a study run without it. On
+    ``g = z <= 0.3`` with the optimum ``min(θ, 0.3)``, a looser level never picks a smaller
+    z where θ > 0.3 (the feasible set only grows and f falls away from θ)."""
+    from reliability_objectives import constrained
+    from test_parallel import constrained_spec
+
+    from ctxcore.executors import summarize_runs
+
+    def spec(pseudo_delta):
+        d = constrained_spec({}).model_dump(mode="json")
+        d["solution_model"].update(pseudo_contexts=16, pseudo_delta=pseudo_delta)
+        return StudySpec.model_validate(d)
+
+    res = run_study(spec(None), objective=constrained)
+    obs = [Observation(e.request, e.value, e.variance, summarize_runs(e.runs))
+           for e in res.evaluations]
+    picks = {}
+    for level in (0.05, 0.45):
+        driver = StudyDriver.restore(spec(level), obs, res.checkpoint)
+        art = driver.policy.artifact
+        assert art["solutions"] == res.policy.artifact["solutions"]
+        pseudo = driver._pseudo_thetas
+        want = driver.surrogate.recommend_at(
+            pseudo, "best_evaluated_mean", seed=_z_seed(spec(level), driver.policy.version),
+            constraints=list(driver.constraints.values()), delta=level)
+        model = driver.solution_model.conditioned_on(pseudo, want)
+        assert model.export(version=driver.policy.version)["weights"] == art["weights"]
+        picks[level] = want[:, 0]
+        if level == 0.05:  # inner.delta's own level: the policy of the study run without it
+            assert art["weights"] == res.policy.artifact["weights"]
+    above = pseudo[:, 0] > 0.3
+    assert np.all(picks[0.45][above] >= picks[0.05][above])
+    assert np.any(picks[0.45][above] > picks[0.05][above])
