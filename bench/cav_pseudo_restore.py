@@ -42,9 +42,10 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="directory of the policy_p{N}.json files")
     ap.add_argument("--pseudo", type=int, nargs="+", default=[0, 128],
                     help="values of solution_model.pseudo_contexts (0: the study's own policy)")
-    ap.add_argument("--pseudo-delta", type=float, nargs="+", default=[None],
-                    help="values of solution_model.pseudo_delta (default: inner.delta); "
-                         "each with every --pseudo > 0, files policy_p{N}_d{DELTA}.json")
+    ap.add_argument("--pseudo-delta", type=float, nargs="+", default=[],
+                    help="values of solution_model.pseudo_delta, each with every --pseudo > 0, "
+                         "files policy_p{N}_d{DELTA}.json (default: the spec's own, files "
+                         "policy_p{N}.json)")
     args = ap.parse_args()
     db = Database(f"sqlite:///{Path(args.db).resolve()}")
     try:
@@ -62,9 +63,11 @@ def main() -> None:
           "contexts finished", flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [(m, pd) for m in args.pseudo for pd in (args.pseudo_delta if m else [None])]
+    own = spec.solution_model.pseudo_delta
+    runs = [(m, pd) for m in args.pseudo for pd in (args.pseudo_delta if m else []) or [None]]
     for m, pd in runs:
-        sm = spec.solution_model.model_copy(update={"pseudo_contexts": m, "pseudo_delta": pd})
+        sm = spec.solution_model.model_copy(update={
+            "pseudo_contexts": m, "pseudo_delta": (own if pd is None else pd) if m else None})
         name = f"policy_p{m}.json" if pd is None else f"policy_p{m}_d{pd:g}.json"
         t0 = time.perf_counter()
         driver = StudyDriver.restore(spec.model_copy(update={"solution_model": sm}), obs,
@@ -72,7 +75,7 @@ def main() -> None:
         assert driver.policy is not None
         text = driver.policy.to_json()
         (out / name).write_text(text)
-        print(f"pseudo_contexts {m}, pseudo_delta {pd}: policy version "
+        print(f"pseudo_contexts {m}, pseudo_delta {sm.pseudo_delta}: policy version "
               f"{driver.policy.version} restored in {time.perf_counter() - t0:.1f} s, sha256 "
               f"{hashlib.sha256(text.encode()).hexdigest()[:12]} -> {out}/{name}",
               flush=True)

@@ -17,13 +17,15 @@
 # The served policy is GP_s conditioned also on the surrogate's feasible recommendation at 128
 # quasi-random contexts never studied (solution_model.pseudo_contexts; 128 fixed before any
 # run; the study asks the same points either way): between the studied contexts it follows
-# the evaluated design that is probably safe there instead of interpolating z*. On the
-# validation list it had 0 unsafe runs of 6,000 over six study states against 49 for the
-# studies' own policies; on the 10,000-scenario test list at this budget (905 evaluations,
-# seeds 1 and 2, run with parallel: {contexts: 4, inner_batch: 2}) 0 and 2 unsafe (Wilson
-# upper 0.038 % and 0.073 %) at 12.82 and 12.53 s, against 4 and 157 unsafe at 11.96 and
-# 10.16 s without (docs/results.md, "pseudo_contexts: 128 in examples/cav.yaml"). It costs
-# travel time: the 11.6 s goal is missed.
+# the evaluated design that is probably safe there instead of interpolating z*. There that
+# design need only be feasible with probability >= 0.8 (solution_model.pseudo_delta: 0.2;
+# the studied contexts keep inner.delta): the largest level of 0.05, 0.2, 0.3, 0.5 with no
+# unsafe run on the validation list over six study states (0, 0, 4 and 10 of 6,000; the
+# studies' own policies 49), 0.52-1.93 s faster there than 0.05. On the 10,000-scenario test
+# list at this budget (905 evaluations, seeds 1 and 2, run with parallel: {contexts: 4,
+# inner_batch: 2}) 1 and 2 unsafe (Wilson upper 0.057 % and 0.073 %) at 12.40 and 12.01 s;
+# with 0.05: 0 and 2 at 12.82 and 12.53 s; the studies' own policies 4 and 157 unsafe at
+# 11.96 and 10.16 s (docs/results.md, "pseudo_delta: 0.2"). The 11.6 s goal is still missed.
 name: cav-constrained
 objective:
   name: cav_intersection
@@ -47,5 +49,6 @@ outer: {iterations: 30, initial: 5, sampling: logdet}
 inner: {iterations: 30, initial: 5, acquisition: qlognei, returns: best_evaluated_mean,
         delta: 0.05}
 surrogate: {kernel: matern32, max_points: 600, replacement: fifo, noise: known}
-solution_model: {kernel: matern32, outputs: independent, pseudo_contexts: 128}
+solution_model: {kernel: matern32, outputs: independent, pseudo_contexts: 128,
+                 pseudo_delta: 0.2}
 seed: 0

@@ -48,6 +48,7 @@ solution_model:
   kernel: matern32
   outputs: independent
   pseudo_contexts: 128
+  pseudo_delta: 0.2
 seed: 2
 parallel:
   contexts: 4
