@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 
 try:
-    from bench.common import stats, write_result
+    from bench.common import stats, wilson, write_result
 except ModuleNotFoundError:  # run as a script: bench/ itself is on sys.path
-    from common import stats, write_result  # type: ignore[no-redef]
+    from common import stats, wilson, write_result  # type: ignore[no-redef]
 
 ROOT = Path(__file__).resolve().parent.parent
 WORKER = Path(__file__).resolve().parent / "cav_worker.py"
@@ -79,14 +79,6 @@ def extract(rev: str, into: Path) -> None:
     subprocess.run(["git", "archive", "-o", str(tar), rev, "ctxcore"], cwd=ROOT, check=True)
     with tarfile.open(tar) as t:
         t.extractall(into, filter="data")
-
-
-def wilson(k: int, n: int, zq: float = 1.96) -> tuple[float, float]:
-    p = k / n
-    den = 1 + zq * zq / n
-    mid = (p + zq * zq / (2 * n)) / den
-    half = zq * math.sqrt(p * (1 - p) / n + zq * zq / (4 * n * n)) / den
-    return mid - half, mid + half
 
 
 def mean_ci(x: np.ndarray) -> tuple[float, float, float]:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -33,21 +32,11 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.common import apply_sets, write_result  # noqa: E402
+from bench.common import apply_sets, wilson, write_result  # noqa: E402
 
 PRESETS = {"paper": ROOT / "examples" / "paper.yaml",
            "constrained": ROOT / "examples" / "cav.yaml"}
 CTX = [sys.executable, "-m", "services.cli"]
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a proportion ``k / n``."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def spec_file(preset: str, seed: int, args: argparse.Namespace, out: Path) -> Path:

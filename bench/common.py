@@ -71,6 +71,16 @@ def stats(samples_s: list[float] | np.ndarray, unit: str = "ms") -> dict[str, fl
     }
 
 
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """95 % Wilson score interval of the proportion ``k / n`` (SciPy's)."""
+    from scipy.stats import binomtest
+
+    if n == 0:
+        return (0.0, 1.0)
+    ci = binomtest(k, n).proportion_ci(0.95, method="wilson")
+    return (float(ci.low), float(ci.high))
+
+
 def time_calls(fn: Callable[[], object], n: int, warmup: int = 10) -> list[float]:
     """Wall time in seconds of ``n`` calls of ``fn`` after ``warmup`` untimed ones."""
     for _ in range(warmup):
