@@ -315,8 +315,9 @@ def test_every_parallel_sampling_rule_runs(sampling):
         assert all(0 <= t <= 2 for t in s.theta)
 
 
-def constrained_spec(parallel: dict) -> StudySpec:
-    """A small constrained study (``g <= 0.3``) with qLogNEI and the given ``parallel``."""
+def constrained_spec(parallel: dict | None = None, **inner) -> StudySpec:
+    """A small constrained study (``g <= 0.3``) with qLogNEI, the given ``parallel`` (default
+    sequential) and ``inner`` settings."""
     return StudySpec.model_validate({
         "name": "c", "objective": {"name": "tests.reliability_objectives:constrained",
                                    "simulations": 2, "batch_size": 2, "outcomes": {"g": {}},
@@ -325,8 +326,8 @@ def constrained_spec(parallel: dict) -> StudySpec:
         "variables": [{"name": "z", "low": -1, "high": 2}],
         "outer": {"iterations": 3, "initial": 2},
         "inner": {"iterations": 4, "initial": 4, "acquisition": "qlognei",
-                  "returns": "best_evaluated_mean"},
-        "parallel": parallel, "seed": 2})
+                  "returns": "best_evaluated_mean", **inner},
+        "parallel": parallel or {}, "seed": 2})
 
 
 def test_constrained_qlognei_batches_run_and_restore():

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from service_fixtures import db_url, pg_url  # noqa: F401
+from test_parallel import constrained_spec
 
 from ctxcore import Box, Policy, StudySpec
 from ctxcore.driver import Observation, StudyDriver
@@ -935,18 +936,6 @@ def test_score_is_the_feasible_target_and_drives_best_so_far():
     plain = constrained_spec().model_copy(update={"objective": constrained_spec().objective
                                                   .model_copy(update={"constraints": []})})
     assert score(plain, 0.7, None, 4) == 0.7
-
-
-def constrained_spec(**inner) -> StudySpec:
-    return StudySpec.model_validate({
-        "name": "c", "objective": {"name": "tests.reliability_objectives:constrained",
-                                   "simulations": 2, "batch_size": 2, "outcomes": {"g": {}},
-                                   "constraints": ["g <= 0.3"]},
-        "contexts": [{"name": "t", "low": 0, "high": 2}],
-        "variables": [{"name": "z", "low": -1, "high": 2}],
-        "outer": {"iterations": 3, "initial": 2},
-        "inner": {"iterations": 4, "initial": 4, "acquisition": "qlognei",
-                  "returns": "best_evaluated_mean", **inner}, "seed": 2})
 
 
 def test_constrained_study_finds_feasible_solutions_and_restores():

@@ -208,7 +208,7 @@ def test_pseudo_delta_sets_the_pseudo_contexts_feasibility_level():
     from ctxcore.executors import summarize_runs
 
     def spec(pseudo_delta):
-        d = constrained_spec({}).model_dump(mode="json")
+        d = constrained_spec().model_dump(mode="json")
         d["solution_model"].update(pseudo_contexts=16, pseudo_delta=pseudo_delta)
         return StudySpec.model_validate(d)
 
