@@ -24,6 +24,8 @@ from scipy.stats import wilcoxon
 #: the columns of runs.csv these comparisons read (what ``--keep`` writes)
 COLUMNS = ("index", "seed", "theta1", "theta2", "travel_time", "min_distance", "safe",
            "exited")
+#: those of them that are counts or flags, written back as integers
+INT_COLUMNS = ("index", "seed", "safe", "exited")
 
 
 def load(path: str) -> dict[str, np.ndarray]:
@@ -87,9 +89,8 @@ def main() -> None:
                 w = csv.writer(f)
                 w.writerow(COLUMNS)
                 for i in range(len(r["seed"])):
-                    w.writerow([repr(float(r[k][i])) if k in ("theta1", "theta2", "travel_time",
-                                                               "min_distance")
-                                else int(r[k][i]) for k in COLUMNS])
+                    w.writerow([int(r[k][i]) if k in INT_COLUMNS else float(r[k][i])
+                                for k in COLUMNS])
 
 
 if __name__ == "__main__":
