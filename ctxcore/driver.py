@@ -908,7 +908,15 @@ class StudyDriver:
         if model is not self.solution_model:  # the policy's solutions: the studied contexts'
             art["solutions"] = self.solution_model.solution_pairs()
             art["pseudo_contexts"] = self.spec.solution_model.pseudo_contexts
+            if self.constraints:  # how the artifact was made: the pseudo contexts' level
+                art["pseudo_delta"] = self._pseudo_delta()
         self.policy = Policy(art)
+
+    def _pseudo_delta(self) -> float:
+        """The feasibility level of the pseudo contexts' z: ``solution_model.pseudo_delta``,
+        else ``inner.delta``."""
+        own = self.spec.solution_model.pseudo_delta
+        return self.spec.inner.delta if own is None else own
 
     def _policy_model(self) -> SolutionModel:
         """The served policy's GP_s with ``solution_model.pseudo_contexts``: GP_s's data plus
@@ -931,7 +939,7 @@ class StudyDriver:
             self._pseudo_thetas, self.spec.inner.returns,
             seed=derive(self.spec.seed, "pseudo-z", version),
             constraints=list(self.constraints.values()),
-            delta=self.spec.inner.delta if sm.pseudo_delta is None else sm.pseudo_delta)
+            delta=self._pseudo_delta())
         return self.solution_model.conditioned_on(self._pseudo_thetas, zs)
 
     # -- checkpoint and restore ------------------------------------------------------------

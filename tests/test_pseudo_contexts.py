@@ -109,6 +109,7 @@ def test_pseudo_contexts_change_the_policy_not_the_study(returns, parallel):
     assert [(s.theta, s.z) for s in res.solutions] == [(s.theta, s.z) for s in plain.solutions]
     art = res.policy.artifact
     assert art["pseudo_contexts"] == 16 and "pseudo_contexts" not in plain.policy.artifact
+    assert "pseudo_delta" not in art  # no constraint: no feasibility level
     assert len(art["train_x"]) == len(res.solutions) + 16
     np.testing.assert_array_equal(res.policy.solutions[0], plain.policy.solutions[0])
     # the pseudo contexts' targets are the surrogate's recommendation there
@@ -220,6 +221,7 @@ def test_pseudo_delta_sets_the_pseudo_contexts_feasibility_level():
         driver = StudyDriver.restore(spec(level), obs, res.checkpoint)
         art = driver.policy.artifact
         assert art["solutions"] == res.policy.artifact["solutions"]
+        assert art["pseudo_delta"] == level  # the artifact says how it was made
         pseudo = driver._pseudo_thetas
         want = driver.surrogate.recommend_at(
             pseudo, "best_evaluated_mean", seed=_z_seed(spec(level), driver.policy.version),
