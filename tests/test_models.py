@@ -549,3 +549,29 @@ def test_fit_with_our_likelihood_reaches_gpytorchs_optimum():
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=5e-3, atol=1e-6, err_msg=k)
     assert _mll_pair(ours)[0][0] == pytest.approx(_mll_pair(theirs)[0][0], rel=1e-6)
+
+
+def test_exact_silences_only_the_first_cholesky_jitter():
+    """Inside ``exact()`` the 1e-8 jitter linear_operator adds to a matrix that is p.s.d. only
+    to rounding (qLogNEI's baseline posterior) is silent; the larger jitter a matrix with an
+    eigenvalue of -5e-8 needs still warns, and both factorizations are the jittered ones."""
+    import warnings
+
+    from linear_operator.utils.cholesky import psd_safe_cholesky
+    from linear_operator.utils.warnings import NumericalWarning
+
+    from ctxcore.models.common import exact
+
+    v = torch.tensor([[1.0], [2.0], [3.0]], dtype=DTYPE)
+    rank_one = v @ v.T  # eigenvalues 14, 0, 0
+    basis, _ = torch.linalg.qr(torch.cat([v, torch.eye(3, dtype=DTYPE)[:, :2]], dim=1))
+    negative = rank_one - 5e-8 * basis[:, 1:] @ basis[:, 1:].T  # eigenvalues 14, -5e-8, -5e-8
+    for matrix, added, expect in ((rank_one, 1e-8, []), (negative, 1e-7, ["1.0e-07"])):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with exact():
+                L = psd_safe_cholesky(matrix)
+        shown = [str(w.message) for w in caught if issubclass(w.category, NumericalWarning)]
+        assert [s.split("jitter of ")[1].split(" ")[0] for s in shown] == expect
+        torch.testing.assert_close(L @ L.T, matrix + added * torch.eye(3, dtype=DTYPE),
+                                   atol=1e-12, rtol=0)

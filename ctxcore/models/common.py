@@ -57,6 +57,13 @@ def exact() -> Iterator[None]:
                 # constrained NEI before any feasible point: it is still the acquisition we want
                 warnings.filterwarnings("ignore",
                                         message="When all training points are infeasible")
+                # qLogNEI's baseline (every evaluated z placed at θ: many close points) has a
+                # joint posterior that is p.s.d. only to rounding, and linear_operator's first
+                # jitter (1e-8) is the remedy; its warning, once per acquisition, broke `ctx
+                # run`'s progress display (164 times in a cav.yaml study). Larger jitters,
+                # a sign of a real conditioning problem, still warn.
+                warnings.filterwarnings("ignore", category=NumericalWarning,
+                                        message=r"A not p\.d\., added jitter of 1\.0e-08 ")
                 yield
         finally:
             torch.set_num_threads(before)
