@@ -8,6 +8,9 @@
 # 10,000-scenario test list of seed 0), study seed 0, outer 10 x inner 10, 20 runs: the
 # smallest margin whose adaptive #1 had no unsafe run there (docs/results.md, "The constrained
 # CAV preset"): 0.5 m (10 runs) 1.7 % unsafe, 0.6 m 1.8 %, 0.7 m 0.2 %, 0.8 m 0 of 1,000.
+# Checked again at this budget: 0.7 m, seed 2, 905 evaluations, had 1 unsafe run of 1,000 on
+# a fresh list (seed 8) at 11.67 s, against 0 at 12.00 s for 0.8 m (docs/results.md, "Margin
+# 0.7 m at the full budget").
 # The worst of n runs keeping a margin only bounds a fresh run's chance of doing worse by
 # 1/(n + 1), so the margin, not the n runs, carries the safety of the unseen tail.
 # Other forms offered: a rate ("safe >= 0.95", aggregate: rate; too coarse at 20 runs) and a
