@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -28,18 +28,10 @@ B = [(11, -1.5, 9.0, 0.7, 1, 1), (12, -0.5, 12.0, 0.9, 1, 1), (13, 0.5, 15.0, 0.
      (14, 1.5, 37.0, 1.5, 1, 1)]
 
 
-def run(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
-        *args: str) -> str:
-    monkeypatch.setattr(sys, "argv", ["cav_pair.py", *args])
-    cav_pair.main()
-    return capsys.readouterr().out
-
-
 def test_paired_figures_and_the_table_by_theta2(tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+                                                run_tool: Callable[..., str]) -> None:
     a, b = write_runs(tmp_path / "a.csv", A), write_runs(tmp_path / "b.csv", B)
-    out = run(monkeypatch, capsys, str(a), str(b), "--by-theta2", "--margin", "0.8")
+    out = run_tool(cav_pair, str(a), str(b), "--by-theta2", "--margin", "0.8")
     # by hand: A 1 unsafe, mean (10 + 12 + 14 + 40) / 4 = 19, 1 not exited; B 0, 18.25, 0;
     # B - A = (-1, 0, +1, -3): mean -0.75, median -0.5, faster in 2, slower in 1
     assert "A: 1 unsafe of 4, 19.00 s, 1 not exited" in out
@@ -51,22 +43,21 @@ def test_paired_figures_and_the_table_by_theta2(tmp_path: Path,
     assert "| [1, 2] | 1 | 40.00 | 0 | 0.0 | 37.00 | 0 | 0.0 | -3.00 | -0.75 |" in out
 
 
-def test_kept_columns_give_the_same_figures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_kept_columns_give_the_same_figures(tmp_path: Path,
+                                            run_tool: Callable[..., str]) -> None:
     a, b = write_runs(tmp_path / "a.csv", A), write_runs(tmp_path / "b.csv", B)
     ka, kb = tmp_path / "a.csv.gz", tmp_path / "b.csv.gz"
-    full = run(monkeypatch, capsys, str(a), str(b), "--by-theta2", "--keep", str(ka), str(kb))
-    kept = run(monkeypatch, capsys, str(ka), str(kb), "--by-theta2")
+    full = run_tool(cav_pair, str(a), str(b), "--by-theta2", "--keep", str(ka), str(kb))
+    kept = run_tool(cav_pair, str(ka), str(kb), "--by-theta2")
     assert kept == full
 
 
 def test_different_scenario_lists_are_refused(tmp_path: Path,
-                                              monkeypatch: pytest.MonkeyPatch,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
+                                              run_tool: Callable[..., str]) -> None:
     a = write_runs(tmp_path / "a.csv", A)
     other = write_runs(tmp_path / "b.csv", [(99, *r[1:]) for r in B])
     with pytest.raises(SystemExit, match="not of the same scenario list"):
-        run(monkeypatch, capsys, str(a), str(other))
+        run_tool(cav_pair, str(a), str(other))
     shorter = write_runs(tmp_path / "c.csv", B[:3])
     with pytest.raises(SystemExit, match="not of the same scenario list"):
-        run(monkeypatch, capsys, str(a), str(shorter))
+        run_tool(cav_pair, str(a), str(shorter))
