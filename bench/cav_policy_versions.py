@@ -1,18 +1,21 @@
 """The policies a stored study published at given versions, as ``policy.json`` files.
 
-A study publishes one policy version per outer iteration (version j: after its j-th solution),
-and its store keeps each one as it was served. So one study from scratch at a larger budget
-also gives the policies of the smaller budgets along the same path: version 30 of an outer-50
-study is the policy it served after 30 contexts, on the same contexts, evaluations and fits
-as far as there, which no second study from scratch on another CPU would be (another CPU's
-rounding sends a study down another path from its first acquisition on). Each version is
-written as ``policy_v{N}.json`` (the artifact as ``ctx run`` writes ``policy.json``) with
-``evaluations``, the number of evaluations the study had told when it published it (with
-parallel contexts, more than ``N`` contexts' worth: the contexts in flight were told some).
+A study publishes a policy version as its outer iterations end (version j: after its j-th
+solution; with parallel contexts the inner loops that end in the same batch are published as
+one version, the highest: the others are never served), and its store keeps each one as it
+was served. So one study from scratch at a
+larger budget also gives the policies of the smaller budgets along the same path: version 28
+of an outer-50 study is the policy it served after 28 contexts, on the same contexts,
+evaluations and fits as far as there, which no second study from scratch on another CPU
+would be (another CPU's rounding sends a study down another path from its first acquisition
+on). Each version is written as ``policy_v{N}.json`` (the artifact as ``ctx run`` writes
+``policy.json``), and the tool prints how many evaluations the study had told when it
+published it (with parallel contexts, more than ``N`` contexts' worth: the contexts in
+flight were told some).
 
-Run (the outer-50 seed-2 study of docs/results/time-levers/budget-1505/)::
+Run (the outer-50 studies of docs/results/time-levers/budget-1505/)::
 
-    python bench/cav_policy_versions.py --db runs/b50/ctx.db --versions 30 40 50 --out runs/b50
+    python bench/cav_policy_versions.py --db runs/b50/ctx.db --versions 28 50 --out runs/b50
 """
 
 from __future__ import annotations
