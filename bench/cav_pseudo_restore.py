@@ -28,9 +28,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def main() -> None:
-    import sqlalchemy as sa
     import yaml
 
+    from bench.common import the_study_id
     from ctxcore import StudySpec
     from ctxcore.driver import StudyDriver
     from services.api.db import Database
@@ -49,17 +49,14 @@ def main() -> None:
     args = ap.parse_args()
     db = Database(f"sqlite:///{Path(args.db).resolve()}")
     try:
-        with db.engine.connect() as conn:
-            ids = conn.execute(sa.text("select id from studies")).scalars().all()
-        if len(ids) != 1:
-            sys.exit(f"{args.db} holds {len(ids)} studies; expected the one study of a ctx run")
-        obs, checkpoint = Store(db).told_observations(ids[0])
+        study_id = the_study_id(db, args.db)
+        obs, checkpoint = Store(db).told_observations(study_id)
     finally:
         db.dispose()
     if checkpoint is None:
         sys.exit(f"{args.db} has no checkpoint: restore needs one (another CPU's replay differs)")
     spec = StudySpec.model_validate(yaml.safe_load(Path(args.spec).read_text()))
-    print(f"study {ids[0]}: {len(obs)} told evaluations, {len(checkpoint['solutions'])} "
+    print(f"study {study_id}: {len(obs)} told evaluations, {len(checkpoint['solutions'])} "
           "contexts finished", flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

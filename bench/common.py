@@ -170,3 +170,15 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
+
+
+def the_study_id(db: Any, path: str) -> str:
+    """The id of the one study in a ``ctx run`` store (``db``: a ``services.api.db.Database``
+    on it); exits with a message naming ``path`` when it holds another number of studies."""
+    import sqlalchemy as sa
+
+    with db.engine.connect() as conn:
+        ids = conn.execute(sa.text("select id from studies")).scalars().all()
+    if len(ids) != 1:
+        sys.exit(f"{path} holds {len(ids)} studies; expected the one study of a ctx run")
+    return str(ids[0])
