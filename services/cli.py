@@ -95,8 +95,8 @@ def run(spec_path: Path = typer.Argument(..., help="study spec (YAML)"),
                                     "(default: CPU count; 0 runs in this process)")) -> None:
     """Run a study embedded (SQLite under DIR, local process pool) with a progress bar.
 
-    Writes policy.json, policy.png and summary.json into DIR. Ctrl-C leaves the study paused;
-    the same command with the same --out resumes it.
+    Writes policy.json, policy.png and summary.json into DIR. Ctrl-C (or SIGTERM) leaves the
+    study paused; the same command with the same --out resumes it.
     """
     from ctxcore.errors import CtxError
     from ctxcore.spec import StudySpec

@@ -1,15 +1,20 @@
 """``ctx run``: one study embedded in this process, on the service's own orchestrator and store.
 
 The database is a SQLite file ``DIR/ctx.db``; batches run in a local process pool. Ctrl-C pauses
-the study (batches already stored are kept) and the same command resumes it. At the end the
-directory holds ``policy.json`` (the artifact), ``surrogate.json`` (the final surrogate, for
-``ctx evaluate``'s adaptive #2), ``policy.png`` and ``summary.json``.
+the study (batches already stored are kept) and the same command resumes it; so does SIGTERM
+(``kill``, ``docker stop``, ``systemctl stop``), sent to this process or to its whole group.
+At the end the directory holds ``policy.json`` (the artifact), ``surrogate.json`` (the final
+surrogate, for ``ctx evaluate``'s adaptive #2), ``policy.png`` and ``summary.json``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from rich.console import Console
@@ -27,6 +32,31 @@ from services.api.settings import Settings
 
 class RunConflict(Exception):
     """The output directory holds another study, or one that cannot resume."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: handled as Ctrl-C is (the study paused, the command resumes it)."""
+
+
+@contextmanager
+def sigterm_pauses() -> Iterator[None]:
+    """Within the block SIGTERM raises :class:`Terminated` in the main thread, so a process
+    manager's stop pauses the study as Ctrl-C does, instead of the default action's kill
+    mid-step (after which the next run resumes the study as after a crash: by replay, from an
+    active status). Outside the block a second SIGTERM kills as usual. A no-op off the main
+    thread, where handlers cannot be set."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handle(signum: int, frame: object) -> None:
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, handle)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class EmbeddedRun:
@@ -81,14 +111,16 @@ class EmbeddedRun:
     def run(self) -> int:
         """Show progress until the study ends; write the outputs. Returns the exit code."""
         try:
-            status = self._follow()
-        except KeyboardInterrupt:
+            with sigterm_pauses():
+                status = self._follow()
+        except KeyboardInterrupt as exc:
+            how = "terminated" if isinstance(exc, Terminated) else "interrupted"
             self.runtime.store.transition(self.study_id, ACTIVE_STATUSES, "paused")
-            self.runtime.orchestrator.interrupt(self.study_id, "interrupted")
+            self.runtime.orchestrator.interrupt(self.study_id, how)
             self.runtime.close()
-            self.console.print(f"[yellow]interrupted[/]: the study is paused in {self.out}; run "
+            self.console.print(f"[yellow]{how}[/]: the study is paused in {self.out}; run "
                                "the same command again to resume it")
-            return 130
+            return 128 + (signal.SIGTERM if how == "terminated" else signal.SIGINT)
         try:
             if status != "completed":
                 error = self.runtime.service.get(self.study_id).error

@@ -143,11 +143,11 @@ def test_alembic_upgrade_and_downgrade_on_postgresql(pg_url: str) -> None:  # no
         engine.dispose()
 
 
-@pytest.mark.timeout(240)
-def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
+def _gated_run_args(tmp_path):
+    """A tiny ``ctx run`` whose first evaluation's 3 runs pass the gate and whose next run
+    waits at it, so a signal always lands mid-study, whatever the machine's speed: the spec,
+    its path, the output and gate directories, the environment and the command."""
     spec_path = tmp_path / "tiny.yaml"
-    # the first evaluation's 3 runs pass the gate, the next run waits at it: Ctrl-C always
-    # lands mid-study, whatever the machine's speed
     spec = {**TINY_SPEC, "outer": {"iterations": 3, "initial": 1},
             "objective": {**TINY_SPEC["objective"],
                           "name": "tests.reliability_objectives:gated"}}
@@ -157,14 +157,25 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "CTX_TEST_GATE": str(gate),
            "CTX_TEST_GATE_FREE": "3"}
     cmd = [CTX, "run", str(spec_path), "--out", str(out), "--workers", "1"]
+    return spec, spec_path, out, gate, env, cmd
+
+
+def _wait_blocked(proc, gate, db) -> None:
+    """Until one evaluation is stored and the next run waits at the gate."""
+    deadline = time.monotonic() + 120
+    while not ((gate / "blocked").exists() and _evaluations_done(db)):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+
+
+@pytest.mark.timeout(240)
+def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
+    spec, spec_path, out, gate, env, cmd = _gated_run_args(tmp_path)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, preexec_fn=default_sigint)
     try:
         db = out / "ctx.db"
-        deadline = time.monotonic() + 120
-        while not ((gate / "blocked").exists() and _evaluations_done(db)):
-            assert proc.poll() is None and time.monotonic() < deadline
-            time.sleep(0.1)
+        _wait_blocked(proc, gate, db)
         proc.send_signal(signal.SIGINT)
         # the interrupt is handled (the study paused in SQL) before the blocked run is let go
         deadline = time.monotonic() + 60
@@ -215,6 +226,54 @@ def test_ctx_run_writes_outputs_and_resumes(tmp_path) -> None:
     spec_path.write_text(yaml.safe_dump({**spec, "seed": 99}))
     other = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert other.returncode == 2 and "with another spec" in " ".join(other.stderr.split())
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("target", ["process", "group"])
+def test_ctx_run_sigterm_pauses_and_resumes(tmp_path, target) -> None:
+    """SIGTERM, as ``docker stop`` sends it (to the process) or ``systemctl stop`` (to every
+    process of the unit: here the whole process group, the pool included), mid-study: the
+    study is paused in SQL with what was stored, the command exits 143 saying how to resume,
+    no pool process is left, and the same command finishes the study."""
+    _, _, out, gate, env, cmd = _gated_run_args(tmp_path)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        db = out / "ctx.db"
+        _wait_blocked(proc, gate, db)
+        if target == "group":
+            os.killpg(proc.pid, signal.SIGTERM)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        # the gate stays shut: the blocked run is stopped by the pool's close, not let go
+        output = proc.communicate(timeout=60)[0].decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, output
+    said = " ".join(output.split())
+    assert "terminated" in said and "run the same command again to resume" in said, said
+    assert "Traceback" not in output
+    deadline = time.monotonic() + 10  # pool processes watch their parent once a second
+    while True:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, "a pool process outlived ctx run"
+        time.sleep(0.2)
+    import sqlite3
+
+    with sqlite3.connect(db) as conn:
+        status, done_before = conn.execute("select status, evaluations_done from studies"
+                                           ).fetchone()
+    assert (status, done_before) == ("paused", 1)  # exactly the runs the gate let through
+    (gate / "open").touch()
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr
+    assert f"({done_before} evaluations stored)" in " ".join((done.stdout + done.stderr).split())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["progress"]["evaluations"] == 2 + 3 * 2
 
 
 def _status(db) -> str | None:
