@@ -46,7 +46,7 @@ if TYPE_CHECKING:
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench.common import RESULTS, machine_info  # noqa: E402
+from bench.common import RESULTS, machine_info, paired_wilcoxon  # noqa: E402
 
 OBJECTIVES = ["synthetic.nonsmooth_reference", "synthetic.nonsmooth", "synthetic.smooth",
               "synthetic.discontinuous", "synthetic.context4", "synthetic.quadratic1d"]
@@ -229,15 +229,6 @@ def _iqr(x: np.ndarray) -> str:
     return f"{q2:.3g} [{q1:.3g}, {q3:.3g}] (mean {np.mean(x):.3g})"
 
 
-def _wilcoxon(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Two-sided paired Wilcoxon p-value (None when every pair ties)."""
-    from scipy.stats import wilcoxon
-
-    if np.allclose(a, b):
-        return None
-    return float(wilcoxon(a, b).pvalue)
-
-
 def compare(rows: list[dict[str, Any]], objective: str, budget: str, config: str,
             against: str, metric: str) -> dict[str, Any] | None:
     """Paired comparison of ``config`` against ``against`` on the seeds both have."""
@@ -250,7 +241,7 @@ def compare(rows: list[dict[str, Any]], objective: str, budget: str, config: str
         return None
     a = np.array([by[config][s] for s in seeds])
     b = np.array([by[against][s] for s in seeds])
-    return {"n": len(seeds), "a": a, "b": b, "p": _wilcoxon(a, b),
+    return {"n": len(seeds), "a": a, "b": b, "p": paired_wilcoxon(a, b),
             "ratio": float(np.median(a) / np.median(b)) if np.median(b) > 0 else float("nan"),
             "wins": int((a < b).sum())}
 

@@ -16,10 +16,15 @@ from __future__ import annotations
 import argparse
 import csv
 import gzip
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import wilcoxon
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench.common import paired_wilcoxon  # noqa: E402
 
 #: the columns of runs.csv these comparisons read (what ``--keep`` writes)
 COLUMNS = ("index", "seed", "theta1", "theta2", "travel_time", "min_distance", "safe",
@@ -64,10 +69,10 @@ def main() -> None:
     print(side("A", a))
     print(side("B", b))
     d = b["travel_time"] - a["travel_time"]
-    p = wilcoxon(d).pvalue if np.any(d) else 1.0
+    p = paired_wilcoxon(b["travel_time"], a["travel_time"])
     print(f"B - A: mean {d.mean():+.3f} s, median {np.median(d):+.3f} s; B faster in "
           f"{int((d < 0).sum())}, slower in {int((d > 0).sum())} of {len(d)} scenarios; "
-          f"paired Wilcoxon p = {p:.2g}")
+          "paired Wilcoxon p = " + ("— (every scenario ties)" if p is None else f"{p:.2g}"))
     if args.by_theta2:
         print(f"\n| θ2 | scenarios | A s | A unsafe | A % < {args.margin:g} m | B s | B unsafe "
               f"| B % < {args.margin:g} m | B - A s | share of the mean's difference s |")

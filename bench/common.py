@@ -81,6 +81,17 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     return (float(ci.low), float(ci.high))
 
 
+def paired_wilcoxon(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Two-sided paired Wilcoxon signed-rank p-value of ``a`` against ``b`` (SciPy's); None
+    when every pair ties (to ``np.allclose``), where the test is undefined."""
+    from scipy.stats import wilcoxon
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if np.allclose(a, b):
+        return None
+    return float(wilcoxon(a, b).pvalue)
+
+
 def time_calls(fn: Callable[[], object], n: int, warmup: int = 10) -> list[float]:
     """Wall time in seconds of ``n`` calls of ``fn`` after ``warmup`` untimed ones."""
     for _ in range(warmup):

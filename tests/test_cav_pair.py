@@ -61,3 +61,38 @@ def test_different_scenario_lists_are_refused(tmp_path: Path,
     shorter = write_runs(tmp_path / "c.csv", B[:3])
     with pytest.raises(SystemExit, match="not of the same scenario list"):
         run_tool(cav_pair, str(a), str(shorter))
+
+
+def _signed_rank_p_by_enumeration(d: list[float]) -> float:
+    """The exact two-sided signed-rank p-value by brute force: every one of the 2^n sign
+    assignments of the ranks of |d| is equally likely under the null (no ties, no zeros)."""
+    import itertools
+
+    ranks = {v: i + 1 for i, v in enumerate(sorted(abs(x) for x in d))}
+    r = [ranks[abs(x)] for x in d]
+    t = sum(ri for ri, x in zip(r, d, strict=True) if x > 0)
+    sums = [sum(ri for ri, s in zip(r, signs, strict=True) if s)
+            for signs in itertools.product([0, 1], repeat=len(d))]
+    low = sum(s <= t for s in sums) / len(sums)
+    high = sum(s >= t for s in sums) / len(sums)
+    return min(1.0, 2 * min(low, high))
+
+
+def test_paired_wilcoxon_against_enumeration_and_ties() -> None:
+    from bench.common import paired_wilcoxon
+
+    a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+    for d in ([0.3, -1.1, 2.5, 0.7, 1.9, 3.2, -0.4, 1.4], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0,
+                                                            8.5]):
+        b = [x + y for x, y in zip(a, d, strict=True)]
+        assert paired_wilcoxon(b, a) == pytest.approx(_signed_rank_p_by_enumeration(d),
+                                                      rel=1e-12)
+    assert _signed_rank_p_by_enumeration([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.5]) == 2 / 256
+    assert paired_wilcoxon(a, a) is None  # every pair ties: no test
+
+
+def test_a_list_where_every_scenario_ties_says_so(tmp_path: Path,
+                                                  run_tool: Callable[..., str]) -> None:
+    a = write_runs(tmp_path / "a.csv", A)
+    out = run_tool(cav_pair, str(a), str(a))
+    assert "paired Wilcoxon p = — (every scenario ties)" in out
