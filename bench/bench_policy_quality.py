@@ -24,6 +24,7 @@ Run (plain-text progress on stdout; resumable)::
     python bench/bench_policy_quality.py run --suite lmc         # solution_model.outputs: lmc
     python bench/bench_policy_quality.py run --suite pseudo      # solution_model.pseudo_contexts
     python bench/bench_policy_quality.py run --suite pseudo_large  # the same at 20 x 10
+    python bench/bench_policy_quality.py run --suite beta        # inner.beta_schedule: cgp_ucb
     # --objective synthetic.context4 (repeatable): only the tasks on those objectives
     python bench/bench_policy_quality.py report
 """
@@ -99,6 +100,12 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # same code
     "pseudo": {"solution_model": {"pseudo_contexts": 128}},
     "pseudo_base": {},
+    # the CGP-UCB beta schedule (Krause & Ong 2011: beta_t = 2 log(t^(d/2+2) pi^2 / 3 delta),
+    # 21-43 over a 10x8 study of Example 2, against the paper's constant 100) as the one
+    # change from the paper's settings, and the paper's settings run beside it by the same
+    # code as its paired baseline
+    "paper_cgp_ucb": {"inner": {"beta_schedule": "cgp_ucb"}},
+    "beta_base": {},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -132,6 +139,10 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
             for c in ("lmc", "independent_rerun")],
     # GP_s on pseudo contexts, on every objective (each task records "pseudo_base" too)
     "pseudo": [(o, "10x8", "pseudo") for o in OBJECTIVES],
+    # the beta schedule alone: CGP-UCB against the paper's constant beta = 100
+    "beta": [(o, "10x8", c) for o in ("synthetic.nonsmooth_reference", "synthetic.nonsmooth",
+                                      "synthetic.discontinuous")
+             for c in ("beta_base", "paper_cgp_ucb")],
     "pseudo_large": [(o, "20x10", "pseudo") for o in OBJECTIVES],
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
@@ -367,7 +378,9 @@ def cmd_report() -> None:
             ("lmc", "paper_rerun", "lmc", "ICM", "The LMC solution model at 10x8: `lmc` against "
              "`paper_rerun` (the ICM, the same code)"),
             ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 10x8: "
-             "`pseudo` against the paper's policy of the same studies (`pseudo_base`)")):
+             "`pseudo` against the paper's policy of the same studies (`pseudo_base`)"),
+            ("paper_cgp_ucb", "beta_base", "CGP-UCB", "β = 100", "The CGP-UCB β schedule at "
+             "10x8: `paper_cgp_ucb` against `beta_base` (the paper's settings, the same code)")):
         lines += _paired_section(rows, config, against, a, b, title)
     lines += _paired_section(rows, "pseudo", "pseudo_base", "pseudo", "paper",
                              "GP_s on 128 pseudo contexts at 20x10: `pseudo` against the paper's "
