@@ -28,7 +28,9 @@
 # list at this budget (905 evaluations, seeds 1 and 2, run with parallel: {contexts: 4,
 # inner_batch: 2}) 1 and 2 unsafe (Wilson upper 0.057 % and 0.073 %) at 12.40 and 12.01 s;
 # with 0.05: 0 and 2 at 12.82 and 12.53 s; the studies' own policies 4 and 157 unsafe at
-# 11.96 and 10.16 s (docs/results.md, "pseudo_delta: 0.2"). The 11.6 s goal is still missed.
+# 11.96 and 10.16 s (docs/results.md, "pseudo_delta: 0.2"); a third seed from scratch (3):
+# 0 unsafe at 12.32 s, its own policy 20 at 12.42 s (docs/results.md, "A third study seed").
+# The 11.6 s goal is still missed.
 # A larger budget does not reach it either: outer 50 (1,505 evaluations) took 12.27 and
 # 12.05 s with 13 and 4 unsafe of 10,000 (seeds 2, 1), against 12.48 and 12.32 s, 30 and 3,
 # for the same studies' policies at 863 (docs/results.md, "A larger budget").
