@@ -114,13 +114,14 @@ class EmbeddedRun:
             with sigterm_pauses():
                 status = self._follow()
         except KeyboardInterrupt as exc:
-            how = "terminated" if isinstance(exc, Terminated) else "interrupted"
+            terminated = isinstance(exc, Terminated)
+            how = "terminated" if terminated else "interrupted"
             self.runtime.store.transition(self.study_id, ACTIVE_STATUSES, "paused")
             self.runtime.orchestrator.interrupt(self.study_id, how)
             self.runtime.close()
             self.console.print(f"[yellow]{how}[/]: the study is paused in {self.out}; run "
                                "the same command again to resume it")
-            return 128 + (signal.SIGTERM if how == "terminated" else signal.SIGINT)
+            return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
         try:
             if status != "completed":
                 error = self.runtime.service.get(self.study_id).error
