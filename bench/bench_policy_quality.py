@@ -144,9 +144,12 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
                                       "synthetic.discontinuous")
              for c in ("beta_base", "paper_cgp_ucb")],
     "pseudo_large": [(o, "20x10", "pseudo") for o in OBJECTIVES],
+    # the two strongest alternatives at the larger budget, each against the paper's settings
+    # run beside them by the same code (the stored 20x10 "paper" rows predate a change of
+    # the kernel's rounding)
     "large": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
-              for c in ("paper", "independent", "qlognei")],
+              for c in ("paper_rerun", "independent", "qlognei")],
 }
 
 JSONL = RESULTS / "policy_quality.jsonl"
@@ -385,6 +388,10 @@ def cmd_report() -> None:
     lines += _paired_section(rows, "pseudo", "pseudo_base", "pseudo", "paper",
                              "GP_s on 128 pseudo contexts at 20x10: `pseudo` against the paper's "
                              "policy of the same studies (`pseudo_base`)", budget="20x10")
+    for config in ("independent", "qlognei"):
+        lines += _paired_section(rows, config, "paper_rerun", config, "paper",
+                                 f"`{config}` at 20x10 against `paper_rerun` (the paper's "
+                                 "settings, the same code)", budget="20x10")
     info = machine_info()
     cpu = info.get("cpu", info["processor"])
     lines += ["", f"Report written on: {cpu}, {info['cores']} cores; "
