@@ -106,6 +106,8 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
     # code as its paired baseline
     "paper_cgp_ucb": {"inner": {"beta_schedule": "cgp_ucb"}},
     "beta_base": {},
+    # the paper's settings run beside the ablation suite by the same code, its paired baseline
+    "ablation_base": {},
     # context sampling on top of "independent" (whose own rule is logdet): with one shared
     # data kernel (ICM) log-det and trace rank contexts identically
     **{f"independent_{rule}": {"solution_model": {"outputs": "independent"},
@@ -125,7 +127,8 @@ SUITES: dict[str, list[tuple[str, str, str]]] = {
     "objectives": [(o, "10x8", c) for o in OBJECTIVES[1:]
                    for c in ("paper", "independent", "qlognei", "independent_spread")],
     "ablation": [(o, "10x8", c) for o in OBJECTIVES
-                 for c in ("best_evaluated_mean", "cgp_ucb", "best_observed", "new")],
+                 for c in ("best_evaluated_mean", "cgp_ucb", "best_observed", "new",
+                           "ablation_base")],
     # the refit schedule at the larger budget, where the surrogate holds the most points
     "refit": [(o, "20x10", c) for o in ("synthetic.nonsmooth_reference",
                                        "synthetic.discontinuous")
@@ -388,6 +391,10 @@ def cmd_report() -> None:
     lines += _paired_section(rows, "pseudo", "pseudo_base", "pseudo", "paper",
                              "GP_s on 128 pseudo contexts at 20x10: `pseudo` against the paper's "
                              "policy of the same studies (`pseudo_base`)", budget="20x10")
+    for config in ("best_observed", "cgp_ucb"):  # the ablation rows run beside ablation_base
+        lines += _paired_section(rows, config, "ablation_base", config, "paper",
+                                 f"`{config}` at 10x8 against `ablation_base` (the paper's "
+                                 "settings, the same code)")
     for config in ("independent", "qlognei"):
         lines += _paired_section(rows, config, "paper_rerun", config, "paper",
                                  f"`{config}` at 20x10 against `paper_rerun` (the paper's "
