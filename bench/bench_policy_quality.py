@@ -373,32 +373,32 @@ def cmd_report() -> None:
                     f"{_fmt_p(cn['p']) if other else ''} | "
                     f"{_ratio(cn) if other else ''} | {_wins(cn) if other else ''} | {_iqr(err)} | "
                     f"{_fmt_p(ce['p']) if other else ''} |")
-    # paired sections at 10x8: (config, against, label of each, title)
-    for config, against, a, b, title in (
-            ("paper", "random", "log-det", "random", "Context sampling at 10x8 with the default "
-             "settings (log-det on the ICM model): log-det against random"),
-            ("lag1", "paper_rerun", "lag1", "paper_rerun", "Refits one step behind the data at "
-             "10x8: `lag1` against `paper_rerun` (the same code)"),
-            ("lmc", "independent_rerun", "lmc", "independent", "The LMC solution model at "
-             "10x8: `lmc` against `independent_rerun` (the same code)"),
-            ("lmc", "paper_rerun", "lmc", "ICM", "The LMC solution model at 10x8: `lmc` against "
-             "`paper_rerun` (the ICM, the same code)"),
-            ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 10x8: "
-             "`pseudo` against the paper's policy of the same studies (`pseudo_base`)"),
-            ("paper_cgp_ucb", "beta_base", "CGP-UCB", "β = 100", "The CGP-UCB β schedule at "
-             "10x8: `paper_cgp_ucb` against `beta_base` (the paper's settings, the same code)")):
-        lines += _paired_section(rows, config, against, a, b, title)
-    lines += _paired_section(rows, "pseudo", "pseudo_base", "pseudo", "paper",
-                             "GP_s on 128 pseudo contexts at 20x10: `pseudo` against the paper's "
-                             "policy of the same studies (`pseudo_base`)", budget="20x10")
-    for config in ("best_observed", "cgp_ucb"):  # the ablation rows run beside ablation_base
-        lines += _paired_section(rows, config, "ablation_base", config, "paper",
-                                 f"`{config}` at 10x8 against `ablation_base` (the paper's "
-                                 "settings, the same code)")
-    for config in ("independent", "qlognei"):
-        lines += _paired_section(rows, config, "paper_rerun", config, "paper",
-                                 f"`{config}` at 20x10 against `paper_rerun` (the paper's "
-                                 "settings, the same code)", budget="20x10")
+    # paired sections: (config, against, label of each, title, budget)
+    pairs = [
+        ("paper", "random", "log-det", "random", "Context sampling at 10x8 with the default "
+         "settings (log-det on the ICM model): log-det against random", "10x8"),
+        ("lag1", "paper_rerun", "lag1", "paper_rerun", "Refits one step behind the data at "
+         "10x8: `lag1` against `paper_rerun` (the same code)", "10x8"),
+        ("lmc", "independent_rerun", "lmc", "independent", "The LMC solution model at "
+         "10x8: `lmc` against `independent_rerun` (the same code)", "10x8"),
+        ("lmc", "paper_rerun", "lmc", "ICM", "The LMC solution model at 10x8: `lmc` against "
+         "`paper_rerun` (the ICM, the same code)", "10x8"),
+        ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 10x8: "
+         "`pseudo` against the paper's policy of the same studies (`pseudo_base`)", "10x8"),
+        ("paper_cgp_ucb", "beta_base", "CGP-UCB", "β = 100", "The CGP-UCB β schedule at "
+         "10x8: `paper_cgp_ucb` against `beta_base` (the paper's settings, the same code)",
+         "10x8"),
+        ("pseudo", "pseudo_base", "pseudo", "paper", "GP_s on 128 pseudo contexts at 20x10: "
+         "`pseudo` against the paper's policy of the same studies (`pseudo_base`)", "20x10"),
+    ]
+    # the ablation rows run beside ablation_base, the large suite's beside paper_rerun
+    pairs += [(c, against, c, "paper", f"`{c}` at {budget} against `{against}` (the paper's "
+               "settings, the same code)", budget)
+              for cs, against, budget in ((("best_observed", "cgp_ucb"), "ablation_base", "10x8"),
+                                          (("independent", "qlognei"), "paper_rerun", "20x10"))
+              for c in cs]
+    for config, against, a, b, title, budget in pairs:
+        lines += _paired_section(rows, config, against, a, b, title, budget=budget)
     info = machine_info()
     cpu = info.get("cpu", info["processor"])
     lines += ["", f"Report written on: {cpu}, {info['cores']} cores; "

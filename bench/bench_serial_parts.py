@@ -59,13 +59,10 @@ def _install_timers(times: dict[str, list[float]]) -> None:
         setattr(cls, name, timed)
 
 
-def _set_acquisition(restarts: int, raw: int) -> None:
+def _set_acquisition(original: Any, restarts: int, raw: int) -> None:
+    """Every acquisition through ``original`` (the driver's ``_argmax_at``) with these
+    multi-start settings instead of the ones it is given."""
     from ctxcore.models import surrogate
-
-    original = getattr(surrogate.Surrogate, "_argmax_at_original", None)
-    if original is None:
-        original = surrogate.Surrogate._argmax_at
-        surrogate.Surrogate._argmax_at_original = original  # type: ignore[attr-defined]
 
     def argmax_at(self: Any, acq: Any, theta: Any, seed: int, opts: Any) -> Any:
         return original(self, acq, theta, seed,
@@ -80,8 +77,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
+    from ctxcore.models.surrogate import Surrogate
     from ctxcore.spec import StudySpec
     from ctxcore.study import run_study
+
+    original_argmax_at = Surrogate._argmax_at
 
     times: dict[str, list[float]] = defaultdict(list)
     _install_timers(times)
@@ -92,7 +92,7 @@ def main() -> None:
     for rep in range(args.repeats):
         for acq in args.acq:
             restarts, raw = (int(x) for x in acq.split(","))
-            _set_acquisition(restarts, raw)
+            _set_acquisition(original_argmax_at, restarts, raw)
             times.clear()
             t0 = time.perf_counter()
             res = run_study(StudySpec.model_validate(spec(args.setting, 0.0)))
@@ -111,7 +111,7 @@ def main() -> None:
             "parts_median_s": {k: round(statistics.median(r["parts"].get(k, {"seconds": 0})
                                                            ["seconds"] for r in rs), 2)
                                for k in labels},
-            "calls": rs[0]["parts"] and {k: v["calls"] for k, v in rs[0]["parts"].items()},
+            "calls": {k: v["calls"] for k, v in rs[0]["parts"].items()},
         }
     write_result("serial_parts", {"setting": args.setting, "summary": summary, "runs": runs},
                  command="python bench/bench_serial_parts.py " + " ".join(sys.argv[1:]))
